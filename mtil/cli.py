@@ -1,0 +1,137 @@
+"""``python -m mtil``: LightningCLI for fit / validate / test / predict, plus the project's own verbs.
+
+Configs live in ``conf/``. A config may start with ``base: other.yaml`` (relative to itself): the base is
+loaded first and this file's keys override it, so ablation configs hold only what they change.
+``--ckpt_path`` takes a file, ``last`` (the newest run's last.ckpt under ``checkpoint.root_dir``) or an MLflow run
+id; a resumed fit continues in the same MLflow run.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import yaml
+from lightning.pytorch.cli import LightningCLI
+
+from callbacks.checkpointing import RunCheckpoint
+from callbacks.run_metadata import MLflowSaveConfig
+from mtil.checkpoints import check_compatible, resolve_ckpt_path, run_id_of
+from mtil.module import MTILModule
+
+LIGHTNING_VERBS = ("fit", "validate", "test", "predict")
+LOGGER_CLASS = "mtil.tracking.MTILMLFlowLogger"
+
+
+class MTILCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser: Any) -> None:
+        parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
+        parser.link_arguments("data.obs_spec", "model.obs_spec", apply_on="instantiate")
+        parser.link_arguments("data.action_dim", "model.action_dim", apply_on="instantiate")
+
+    def before_instantiate_classes(self) -> None:
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        if not cfg.get("ckpt_path"):
+            return
+        root = cfg.checkpoint.root_dir if cfg.get("checkpoint") else "checkpoints"
+        path = resolve_ckpt_path(cfg.ckpt_path, root)
+        cfg.ckpt_path = str(path)
+        run_id = run_id_of(path)
+        logger = cfg.trainer.get("logger")
+        if self.subcommand == "fit" and run_id and isinstance(logger, dict) is False and logger is not None:
+            if getattr(logger, "class_path", None) in (LOGGER_CLASS, "lightning.pytorch.loggers.MLFlowLogger"):
+                logger.init_args.run_id = run_id  # continue the same MLflow run
+
+    def _check_ckpt(self) -> None:
+        ckpt = self.config_init[self.subcommand].get("ckpt_path")
+        if ckpt:
+            check_compatible(ckpt, self.model)
+
+    before_fit = before_validate = before_test = before_predict = _check_ckpt
+
+
+def trainer_defaults() -> dict[str, Any]:
+    return {
+        "logger": {"class_path": LOGGER_CLASS},
+        "gradient_clip_val": 1.0,
+        "log_every_n_steps": 10,
+    }
+
+
+def expand_base_configs(argv: list[str]) -> list[str]:
+    """Replace ``--config FILE`` whose YAML has a ``base:`` key by the chain base..., FILE (without the key)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        value = None
+        if arg == "--config" and i + 1 < len(argv):
+            value, i = argv[i + 1], i + 2
+        elif arg.startswith("--config="):
+            value, i = arg.split("=", 1)[1], i + 1
+        else:
+            out.append(arg)
+            i += 1
+            continue
+        out.extend(_config_chain(Path(value), seen=()))
+    return out
+
+
+def _config_chain(path: Path, seen: tuple[Path, ...]) -> list[str]:
+    if not path.is_file():
+        return ["--config", str(path)]  # let LightningCLI report the missing file
+    if path.resolve() in seen:
+        raise SystemExit(f"error: config {path} includes itself through 'base:'")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict) or "base" not in data:
+        return ["--config", str(path)]
+    base = data.pop("base")
+    chain = []
+    for b in [base] if isinstance(base, str) else base:
+        chain += _config_chain((path.parent / b), seen + (path.resolve(),))
+    # jsonargparse accepts a YAML string in place of a file name
+    return chain + ["--config", yaml.safe_dump(data, sort_keys=False)] if data else chain
+
+
+def cli_main(args: list[str] | None = None, run: bool = True) -> MTILCLI:
+    """Entry point for the Lightning verbs; ``args`` lets tests drive the CLI from Python."""
+    argv = expand_base_configs(list(sys.argv[1:] if args is None else args))
+    return MTILCLI(
+        MTILModule,
+        None,
+        subclass_mode_data=True,
+        save_config_callback=MLflowSaveConfig,
+        save_config_kwargs={"save_to_log_dir": False},
+        trainer_defaults=trainer_defaults(),
+        seed_everything_default=0,
+        args=argv,
+        run=run,
+        auto_configure_optimizers=False,
+    )
+
+
+VERBS = {
+    "fit": "train a policy (LightningCLI): python -m mtil fit --config conf/memory.yaml",
+    "validate": "validation loss of a checkpoint (LightningCLI)",
+    "test": "test loss of a checkpoint (LightningCLI)",
+    "predict": "predict action chunks with a checkpoint (LightningCLI)",
+}
+
+
+def usage() -> str:
+    lines = ["usage: python -m mtil VERB [options]   (python -m mtil VERB --help for a verb's options)", "", "verbs:"]
+    lines += [f"  {name:<10} {desc}" for name, desc in VERBS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return
+    verb = argv[0]
+    if verb in LIGHTNING_VERBS:
+        cli_main(argv)
+        return
+    raise SystemExit(f"error: unknown verb {verb!r}\n\n{usage()}")

@@ -1,0 +1,148 @@
+"""``MTILModule``: trains an ``MTILPolicy`` on whole padded trajectories (no truncated back-propagation).
+
+The module owns the loss, the optimiser, the metrics and the logging; the network is ``mtil.policy.MTILPolicy``.
+Each batch is the model's parallel scan over B full trajectories; chunk targets are built per step and the
+loss averages over valid (step, chunk offset) pairs only.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import lightning as L
+import torch
+from torch import Tensor
+from torchmetrics import MeanMetric, MeanSquaredError, MeanAbsoluteError
+
+from datamodules.batch import ACTION, LENGTH, OBS
+from mtil.losses import ChunkPadding, chunk_targets, masked_chunk_loss
+from mtil.nn.backbone import BackboneConfig
+from mtil.nn.encoders import EncoderConfig
+from mtil.policy import MTILPolicy
+
+
+class MTILModule(L.LightningModule):
+    """
+    Args:
+        obs_spec, action_dim: linked from the data module (``data.obs_spec``, ``data.action_dim``).
+        chunk_size, history, backbone, encoder: the policy (see ``MTILPolicy``).
+        loss: ``mse`` (the paper) or ``l1`` (ACT).
+        chunk_padding: ``repeat_last`` (the paper: targets past the end repeat the last action) or ``mask`` (ACT).
+        lr, weight_decay, betas: AdamW; norms, biases and the SSM's A_log, dt_bias, D get no weight decay.
+        warmup_steps: linear warm-up from 0.
+        schedule_steps: length of the cosine decay; None uses the trainer's estimate of the total steps.
+        min_lr_ratio: the cosine's floor as a fraction of ``lr``.
+    """
+
+    def __init__(
+        self,
+        obs_spec: dict[str, list[int]],
+        action_dim: int,
+        chunk_size: int = 20,
+        history: str = "full",
+        backbone: BackboneConfig = BackboneConfig(),
+        encoder: EncoderConfig = EncoderConfig(),
+        loss: Literal["mse", "l1"] = "mse",
+        chunk_padding: ChunkPadding = "repeat_last",
+        lr: float = 3e-4,
+        weight_decay: float = 0.01,
+        betas: tuple[float, float] = (0.9, 0.95),
+        warmup_steps: int = 100,
+        schedule_steps: int | None = None,
+        min_lr_ratio: float = 0.1,
+    ) -> None:
+        super().__init__()
+        if loss not in ("mse", "l1"):
+            raise ValueError(f"loss must be 'mse' or 'l1', got {loss!r}")
+        if chunk_padding not in ("repeat_last", "mask"):
+            raise ValueError(f"chunk_padding must be 'repeat_last' or 'mask', got {chunk_padding!r}")
+        self.save_hyperparameters()
+        self.policy = MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder)
+        self.val_loss = MeanMetric()
+        self.val_mse = MeanSquaredError(num_outputs=action_dim)
+        self.val_mae = MeanAbsoluteError(num_outputs=action_dim)
+
+    # ---------------------------------------------------------------------------------------------- set-up
+    def setup(self, stage: str) -> None:
+        """Take the normalisation statistics from the data module unless they came with a checkpoint."""
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        stats = getattr(dm, "stats", None)
+        if not bool(self.policy.normalizer.initialized) and stats is not None:
+            self.policy.normalizer.set_stats(stats)
+
+    # ------------------------------------------------------------------------------------------------- loss
+    def model_step(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Returns (loss, count, predictions, normalised targets, valid mask)."""
+        pred, _ = self.policy(batch[OBS])  # (B, L, K, A)
+        actions = self.policy.normalizer.normalize_action(batch[ACTION])
+        targets, valid = chunk_targets(actions, batch[LENGTH], self.hparams.chunk_size, self.hparams.chunk_padding)
+        loss, count = masked_chunk_loss(pred, targets, valid, self.hparams.loss)
+        return loss, count, pred, targets, valid
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        loss, count, *_ = self.model_step(batch)
+        if not torch.isfinite(loss):
+            inputs_ok = all(bool(torch.isfinite(v.float()).all()) for v in [*batch[OBS].values(), batch[ACTION]])
+            raise FloatingPointError(
+                f"non-finite training loss ({float(loss)}) at epoch {self.current_epoch}, global step {self.global_step}, "
+                f"batch {batch_idx}; the batch's inputs are {'finite' if inputs_ok else 'NOT finite (check the data)'}. "
+                "Training stopped; checkpoints and the MLflow run written so far are kept. "
+                "Try a lower model.lr or trainer.gradient_clip_val."
+            )
+        bsz = batch[LENGTH].numel()
+        self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=bsz)
+        self.log("train/valid_pairs", count.float(), on_step=True, on_epoch=False, batch_size=bsz)
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        loss, count, pred, targets, valid = self.model_step(batch)
+        self.val_loss.update(loss, weight=count)
+        unnorm = self.policy.normalizer.unnormalize_action
+        self.val_mse.update(unnorm(pred[valid]), unnorm(targets[valid]))
+        self.val_mae.update(unnorm(pred[valid]), unnorm(targets[valid]))
+
+    def on_validation_epoch_end(self) -> None:
+        mse, mae = self.val_mse.compute(), self.val_mae.compute()
+        self.log("val/loss", self.val_loss.compute(), prog_bar=True, sync_dist=True)
+        self.log("val/action_mse", mse.mean(), sync_dist=True)
+        self.log("val/action_mae", mae.mean(), sync_dist=True)
+        for i in range(mse.numel()):
+            self.log(f"val/action_mse/dim{i}", mse[i], sync_dist=True)
+            self.log(f"val/action_mae/dim{i}", mae[i], sync_dist=True)
+        for m in (self.val_loss, self.val_mse, self.val_mae):
+            m.reset()
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        loss, count, *_ = self.model_step(batch)
+        self.log("test/loss", loss, batch_size=batch[LENGTH].numel(), sync_dist=True)
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        """Action chunks (B, L, K, A) in environment units."""
+        pred, _ = self.policy(batch[OBS])
+        return self.policy.normalizer.unnormalize_action(pred)
+
+    # ------------------------------------------------------------------------------------------ optimiser
+    def configure_optimizers(self) -> dict[str, Any]:
+        hp = self.hparams
+        decay, no_decay = [], []
+        for name, p in self.policy.named_parameters():
+            if not p.requires_grad:
+                continue
+            skip = p.ndim < 2 or getattr(p, "_no_weight_decay", False)
+            (no_decay if skip else decay).append(p)
+        opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=hp.lr, betas=tuple(hp.betas),
+        )
+        total = hp.schedule_steps or max(int(self.trainer.estimated_stepping_batches), 1)
+        warmup, floor = hp.warmup_steps, hp.min_lr_ratio
+
+        def lr_lambda(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            progress = min((step - warmup) / max(total - warmup, 1), 1.0)
+            return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "name": "lr"}}

@@ -1,0 +1,182 @@
+"""Observation encoders: an MLP for low-dimensional vectors, CNN/ViT encoders for camera images.
+
+Image trajectories are large: 8 trajectories x 400 frames x 3 cameras is ~10k images, which no encoder can take
+in one pass. ``ImageEncoder`` therefore runs over the frames in chunks of ``frame_chunk``: a frozen encoder under
+``no_grad`` (activation memory ~ one chunk), a trainable one optionally with activation checkpointing (memory
+~ one chunk's activations plus the (N, features) outputs, at the price of a second forward in backward).
+Without checkpointing a trainable ResNet-18 keeps ~2.5 MB of activations per 224x224 frame, i.e. ~25 GB for
+the batch above; with checkpointing that drops to one chunk's worth (~1.3 GB for 512 frames) plus the outputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class EncoderConfig:
+    """How observations become the per-step encoding x_t.
+
+    Low-dimensional keys:
+        lowdim_hidden, lowdim_layers: the MLP applied to the concatenated (normalised) vectors.
+    Cameras:
+        image_backbone: ``small_cnn`` (trains quickly on a CPU) or any timm model name, e.g. ``resnet18`` or
+            ``vit_small_patch14_dinov2``.
+        pretrained: load the timm weights (needs them downloaded or cached; tests use False).
+        frozen: keep the image backbone fixed (runs under no_grad, in eval mode).
+        image_features: size of each camera's projected feature.
+        share_image_encoder: one backbone for all cameras (as ACT does) or one per camera.
+        frame_chunk: frames per encoder pass (bounds activation memory, see the module docstring).
+        checkpointing: activation checkpointing of trainable image backbones.
+        timm_kwargs: extra keyword arguments for ``timm.create_model`` (e.g. ``{"dynamic_img_size": true}``).
+    """
+
+    lowdim_hidden: int = 256
+    lowdim_layers: int = 2
+    image_backbone: str = "small_cnn"
+    pretrained: bool = False
+    frozen: bool = False
+    image_features: int = 256
+    share_image_encoder: bool = True
+    frame_chunk: int = 512
+    checkpointing: bool = False
+    timm_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.frame_chunk < 1:
+            raise ValueError(f"EncoderConfig.frame_chunk must be >= 1, got {self.frame_chunk}")
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int, layers: int) -> nn.Sequential:
+    dims = [in_dim] + [hidden] * (layers - 1) + [out_dim]
+    mods: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        mods.append(nn.Linear(a, b))
+        if i < len(dims) - 2:
+            mods.append(nn.GELU())
+    return nn.Sequential(*mods)
+
+
+class SmallCNN(nn.Module):
+    """A four-layer CNN (~100k parameters) for quick CPU training on small images."""
+
+    def __init__(self, out_features: int = 256) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GroupNorm(8, 32), nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1, padding=1), nn.ReLU(),
+            nn.AdaptiveAvgPool2d(4), nn.Flatten(),
+        )
+        self.num_features = 64 * 16
+        self.mean, self.std = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+def create_image_backbone(cfg: EncoderConfig) -> tuple[nn.Module, int, tuple[float, ...], tuple[float, ...]]:
+    """Returns (module, feature size, mean, std) for the configured backbone."""
+    if cfg.image_backbone == "small_cnn":
+        net = SmallCNN()
+        return net, net.num_features, net.mean, net.std
+    import timm  # heavy import, only when a timm model is asked for
+
+    # num_classes=0 gives pooled features; weights come from timm's hub cache when pretrained=True.
+    net = timm.create_model(cfg.image_backbone, pretrained=cfg.pretrained, num_classes=0, **cfg.timm_kwargs)
+    pcfg = getattr(net, "pretrained_cfg", {}) or {}
+    mean = tuple(pcfg.get("mean", IMAGENET_MEAN))
+    std = tuple(pcfg.get("std", IMAGENET_STD))
+    return net, int(net.num_features), mean, std
+
+
+class ImageEncoder(nn.Module):
+    """(..., 3, H, W) uint8 or [0, 1] float frames -> (..., out_features), evaluated in chunks of frames."""
+
+    def __init__(self, cfg: EncoderConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.backbone, feats, mean, std = create_image_backbone(cfg)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+        self.proj = nn.Linear(feats, cfg.image_features)
+        if cfg.frozen:
+            self.backbone.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> "ImageEncoder":
+        super().train(mode)
+        if self.cfg.frozen:
+            self.backbone.eval()  # frozen batch-norm statistics stay fixed
+        return self
+
+    def _features(self, frames: Tensor) -> Tensor:
+        x = frames.float()
+        if frames.dtype == torch.uint8:
+            x = x / 255.0
+        return self.backbone((x - self.mean) / self.std)
+
+    def forward(self, images: Tensor) -> Tensor:
+        lead = images.shape[:-3]
+        frames = images.reshape(-1, *images.shape[-3:])  # (N, 3, H, W)
+        outs = []
+        for chunk in frames.split(self.cfg.frame_chunk):
+            if self.cfg.frozen:
+                with torch.no_grad():
+                    outs.append(self._features(chunk))
+            elif self.cfg.checkpointing and torch.is_grad_enabled():
+                outs.append(checkpoint(self._features, chunk, use_reentrant=False))
+            else:
+                outs.append(self._features(chunk))
+        feats = torch.cat(outs) if outs else frames.new_zeros(0, self.proj.in_features, dtype=torch.float32)
+        return self.proj(feats).view(*lead, -1)
+
+
+class ObservationEncoder(nn.Module):
+    """Fuses every observation key into one vector per step.
+
+    ``obs_spec`` maps a key to its per-step shape: (D,) for a vector, (3, H, W) for a camera.
+    Input: a dict of (B, L, *shape) tensors (already normalised); output: (B, L, out_dim).
+    """
+
+    def __init__(self, obs_spec: dict[str, tuple[int, ...]], out_dim: int, cfg: EncoderConfig) -> None:
+        super().__init__()
+        self.lowdim_keys = sorted(k for k, s in obs_spec.items() if len(s) == 1)
+        self.image_keys = sorted(k for k, s in obs_spec.items() if len(s) == 3)
+        bad = [k for k, s in obs_spec.items() if len(s) not in (1, 3) or (len(s) == 3 and s[0] != 3)]
+        if bad or not obs_spec:
+            raise ValueError(
+                f"ObservationEncoder: each observation must be a vector (D,) or an image (3, H, W); got "
+                f"{ {k: tuple(obs_spec[k]) for k in bad} if bad else 'no observation keys'}"
+            )
+        fused = 0
+        self.lowdim = None
+        if self.lowdim_keys:
+            in_dim = sum(obs_spec[k][0] for k in self.lowdim_keys)
+            self.lowdim = mlp(in_dim, cfg.lowdim_hidden, cfg.lowdim_hidden, cfg.lowdim_layers)
+            fused += cfg.lowdim_hidden
+        self.images = nn.ModuleDict()
+        if self.image_keys:
+            if cfg.share_image_encoder:
+                shared = ImageEncoder(cfg)
+                self.images.update({k: shared for k in self.image_keys})
+            else:
+                self.images.update({k: ImageEncoder(cfg) for k in self.image_keys})
+            fused += cfg.image_features * len(self.image_keys)
+        self.fuse = nn.Sequential(nn.Linear(fused, out_dim), nn.LayerNorm(out_dim))
+
+    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        parts = []
+        if self.lowdim is not None:
+            parts.append(self.lowdim(torch.cat([obs[k].float() for k in self.lowdim_keys], dim=-1)))
+        parts.extend(self.images[k](obs[k]) for k in self.image_keys)
+        return self.fuse(torch.cat(parts, dim=-1))

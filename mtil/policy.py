@@ -1,0 +1,116 @@
+"""The MTIL policy: observation o_t -> x_t -> sequence backbone (history in h_t) -> action chunk a_{t:t+K-1}.
+
+``forward`` runs whole trajectories in parallel (training); ``step`` runs one time step with the recurrent state
+(control). Both compute the same function: ``unnormalize(forward(obs)[:, t]) == step(obs[:, t], state_t)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from mtil.nn.backbone import BackboneConfig, SequenceBackbone, build_backbone
+from mtil.nn.encoders import EncoderConfig, ObservationEncoder, mlp
+from mtil.nn.history import WindowedBackbone, parse_history
+from mtil.normalize import Normalizer
+
+
+class MTILPolicy(nn.Module):
+    """MTIL (Zhou et al., RA-L 2025).
+
+    Args:
+        obs_spec: per-step shape of each observation key: (D,) vectors, (3, H, W) cameras.
+        action_dim: A, the action size.
+        chunk_size: K, actions predicted per step (ACT and the paper use 100 on ALOHA; smaller tasks need less).
+        history: ``full`` (MTIL Full: the state runs through the whole trajectory) or ``window=k`` (each step sees
+            observations t-k+1..t only; ``window=1`` is Markovian).
+        backbone, encoder: component configs.
+    """
+
+    def __init__(
+        self,
+        obs_spec: Mapping[str, Sequence[int]],
+        action_dim: int,
+        chunk_size: int = 20,
+        history: str = "full",
+        backbone: BackboneConfig | None = None,
+        encoder: EncoderConfig | None = None,
+    ) -> None:
+        super().__init__()
+        if action_dim < 1 or chunk_size < 1:
+            raise ValueError(f"MTILPolicy: action_dim={action_dim} and chunk_size={chunk_size} must be >= 1")
+        bad = [k for k in obs_spec if not k or "." in k]
+        if bad:
+            raise ValueError(f"MTILPolicy: observation keys must be non-empty and contain no '.', got {bad}")
+        backbone = backbone or BackboneConfig()
+        encoder = encoder or EncoderConfig()
+        self.obs_spec = {k: tuple(int(d) for d in s) for k, s in obs_spec.items()}
+        self.action_dim, self.chunk_size, self.history = action_dim, chunk_size, history
+        self.window = parse_history(history)
+        self.normalizer = Normalizer({k: s[0] for k, s in self.obs_spec.items() if len(s) == 1}, action_dim)
+        self.encoder = ObservationEncoder(self.obs_spec, backbone.d_model, encoder)
+        seq: SequenceBackbone = build_backbone(backbone)
+        self.backbone = seq if self.window is None else WindowedBackbone(seq, self.window)
+        self.head = mlp(backbone.d_model, backbone.d_model, chunk_size * action_dim, 2)
+
+    # ------------------------------------------------------------------------------------------------ checks
+    def check_obs(self, obs: Mapping[str, Tensor], lead_dims: int) -> None:
+        """Every key present with shape (*lead, *spec), and all keys sharing the same leading dims."""
+        missing = sorted(set(self.obs_spec) - set(obs))
+        if missing:
+            raise ValueError(f"MTILPolicy: observation keys {missing} missing; got {sorted(obs)}")
+        lead = None
+        for k, spec in self.obs_spec.items():
+            shape = tuple(obs[k].shape)
+            if len(shape) != lead_dims + len(spec) or shape[lead_dims:] != spec or (lead is not None and shape[:lead_dims] != lead):
+                dims = "(B, L, " if lead_dims == 2 else "(B, "
+                raise ValueError(
+                    f"MTILPolicy: observation {k!r} should have shape {dims}{', '.join(map(str, spec))})"
+                    f"{'' if lead is None else ' with leading dims ' + str(lead)}, got {shape}"
+                )
+            lead = shape[:lead_dims]
+
+    # ------------------------------------------------------------------------------------------------- model
+    def init_state(self, batch_size: int, device: torch.device | None = None) -> Any:
+        return self.backbone.init_state(batch_size, device=device)
+
+    def encode(self, obs: Mapping[str, Tensor]) -> Tensor:
+        """Raw observations (B, L, ...) -> x (B, L, d_model)."""
+        return self.encoder(self.normalizer.normalize_obs(obs))
+
+    def forward(self, obs: Mapping[str, Tensor], state: Any = None) -> tuple[Tensor, Any]:
+        """Whole trajectories.
+
+        Args:
+            obs: key -> (B, L, *obs_spec[key]) raw observations (images uint8 or [0, 1] float).
+            state: backbone state before step 0 (None: start of a trajectory).
+
+        Returns:
+            chunks: (B, L, K, A) predicted action chunks in *normalised* action units (what the loss compares);
+            the backbone state after the last step.
+        """
+        self.check_obs(obs, lead_dims=2)
+        x = self.encode(obs)  # (B, L, d_model)
+        h, state = self.backbone(x, state)  # (B, L, d_model)
+        bsz, seqlen, _ = h.shape
+        return self.head(h).view(bsz, seqlen, self.chunk_size, self.action_dim), state
+
+    @torch.no_grad()
+    def step(self, obs: Mapping[str, Tensor], state: Any) -> tuple[Tensor, Any]:
+        """One control step.
+
+        Args:
+            obs: key -> (B, *obs_spec[key]) raw observation at the current time.
+            state: from ``init_state`` at the start of an episode, then from the previous ``step``.
+
+        Returns:
+            chunk: (B, K, A) actions for t..t+K-1 in environment units; the new state.
+        """
+        self.check_obs(obs, lead_dims=1)
+        x = self.encode({k: v[:, None] for k, v in obs.items()})[:, 0]  # (B, d_model)
+        h, state = self.backbone.step(x, state)
+        chunk = self.head(h).view(-1, self.chunk_size, self.action_dim)
+        return self.normalizer.unnormalize_action(chunk), state
