@@ -30,16 +30,29 @@ class MTILCLI(LightningCLI):
         parser.link_arguments("data.obs_spec", "model.obs_spec", apply_on="instantiate")
         parser.link_arguments("data.action_dim", "model.action_dim", apply_on="instantiate")
 
+    def _parse_ckpt_path(self) -> None:
+        """Resolve ``--ckpt_path`` (file, ``last``, run id) to a file first.
+
+        For validate/test/predict, Lightning then takes the model config from the checkpoint. For fit it does
+        not: a resumed fit uses the config given, and a checkpoint that does not fit it is refused with the
+        mismatching shapes (``before_fit``) instead of being silently preferred.
+        """
+        sub = self.config.get("subcommand")
+        if not sub or not self.config[sub].get("ckpt_path"):
+            return
+        cfg = self.config[sub]
+        root = cfg.checkpoint.root_dir if cfg.get("checkpoint") else "checkpoints"
+        cfg.ckpt_path = str(resolve_ckpt_path(cfg.ckpt_path, root))
+        if sub != "fit":
+            super()._parse_ckpt_path()
+
     def before_instantiate_classes(self) -> None:
         cfg = self.config[self.subcommand] if self.subcommand else self.config
         if not cfg.get("ckpt_path"):
             return
-        root = cfg.checkpoint.root_dir if cfg.get("checkpoint") else "checkpoints"
-        path = resolve_ckpt_path(cfg.ckpt_path, root)
-        cfg.ckpt_path = str(path)
-        run_id = run_id_of(path)
+        run_id = run_id_of(cfg.ckpt_path)
         logger = cfg.trainer.get("logger")
-        if self.subcommand == "fit" and run_id and isinstance(logger, dict) is False and logger is not None:
+        if self.subcommand == "fit" and run_id and logger is not None and not isinstance(logger, (bool, list)):
             if getattr(logger, "class_path", None) in (LOGGER_CLASS, "lightning.pytorch.loggers.MLFlowLogger"):
                 logger.init_args.run_id = run_id  # continue the same MLflow run
 

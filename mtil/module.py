@@ -41,8 +41,8 @@ class MTILModule(L.LightningModule):
         action_dim: int,
         chunk_size: int = 20,
         history: str = "full",
-        backbone: BackboneConfig = BackboneConfig(),
-        encoder: EncoderConfig = EncoderConfig(),
+        backbone: BackboneConfig = BackboneConfig(),  # noqa: B008 - a frozen-by-convention config, never mutated
+        encoder: EncoderConfig = EncoderConfig(),  # noqa: B008
         loss: Literal["mse", "l1"] = "mse",
         chunk_padding: ChunkPadding = "repeat_last",
         lr: float = 3e-4,
@@ -58,6 +58,9 @@ class MTILModule(L.LightningModule):
         if chunk_padding not in ("repeat_last", "mask"):
             raise ValueError(f"chunk_padding must be 'repeat_last' or 'mask', got {chunk_padding!r}")
         self.save_hyperparameters()
+        # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters
+        backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
+        encoder = EncoderConfig(**encoder) if isinstance(encoder, dict) else encoder
         self.policy = MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder)
         self.val_loss = MeanMetric()
         self.val_mse = MeanSquaredError(num_outputs=action_dim)
@@ -85,7 +88,7 @@ class MTILModule(L.LightningModule):
         if not torch.isfinite(loss):
             inputs_ok = all(bool(torch.isfinite(v.float()).all()) for v in [*batch[OBS].values(), batch[ACTION]])
             raise FloatingPointError(
-                f"non-finite training loss ({float(loss)}) at epoch {self.current_epoch}, global step {self.global_step}, "
+                f"non-finite training loss ({float(loss.detach())}) at epoch {self.current_epoch}, global step {self.global_step}, "
                 f"batch {batch_idx}; the batch's inputs are {'finite' if inputs_ok else 'NOT finite (check the data)'}. "
                 "Training stopped; checkpoints and the MLflow run written so far are kept. "
                 "Try a lower model.lr or trainer.gradient_clip_val."

@@ -15,7 +15,13 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
 
 def resolve_tracking_uri(explicit: str | None = None) -> str:
-    return explicit or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    """The explicit URI, else $MLFLOW_TRACKING_URI, else ./mlflow.db; relative SQLite paths are made absolute
+    (MLflow caches stores by URI, so a relative one would follow whichever directory opened it first)."""
+    uri = explicit or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
+        uri = prefix + os.path.abspath(uri[len(prefix):])
+    return uri
 
 
 class MTILMLFlowLogger(MLFlowLogger):

@@ -1,0 +1,49 @@
+"""Shared fixtures: tiny configs and a clean working directory per test (the embedded MLflow store lands there)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_threads() -> None:
+    torch.manual_seed(0)
+
+
+@pytest.fixture
+def workdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    return tmp_path
+
+
+def tiny_fit_args(data_dir: str = "data/cue", epochs: int = 2, extra: list[str] | None = None) -> list[str]:
+    """A seconds-long fit of the memory config through the real CLI."""
+    return [
+        "fit", "--config", str(REPO / "conf" / "memory.yaml"),
+        "--trainer.max_epochs", str(epochs),
+        "--trainer.enable_progress_bar", "false",
+        "--trainer.enable_model_summary", "false",
+        "--trainer.log_every_n_steps", "1",
+        "--data.init_args.data_dir", data_dir,
+        "--data.init_args.num_episodes", "12",
+        "--data.init_args.batch_size", "4",
+        "--data.init_args.delay", "4",
+        "--model.backbone.d_model", "16",
+        "--model.backbone.d_state", "8",
+        "--model.backbone.headdim", "8",
+        "--model.encoder.lowdim_hidden", "16",
+        *(extra or []),
+    ]
+
+
+def mlflow_client():
+    import mlflow
+
+    return mlflow.MlflowClient(f"sqlite:///{os.getcwd()}/mlflow.db")

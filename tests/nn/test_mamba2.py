@@ -1,0 +1,134 @@
+import pytest
+import torch
+
+from mtil.nn import Mamba2
+from mtil.nn.ssd import ssd_chunked, ssd_sequential
+
+TOL = 1e-4
+
+SHAPES = [
+    # batch, length, d_model, d_state, headdim, chunk_size, ngroups
+    (1, 64, 32, 16, 8, 16, 1),
+    (3, 45, 32, 16, 8, 16, 1),  # L not a multiple of chunk_size
+    (2, 7, 48, 8, 16, 64, 1),  # L shorter than one chunk
+    (2, 100, 64, 32, 32, 32, 2),  # two groups
+    (4, 33, 16, 4, 4, 8, 1),
+]
+
+
+def loop(m: Mamba2, x: torch.Tensor, state):
+    ys = []
+    for t in range(x.size(1)):
+        y, state = m.step(x[:, t], state)
+        ys.append(y)
+    return torch.stack(ys, 1), state
+
+
+def random_state(m: Mamba2, batch: int):
+    s = m.init_state(batch)
+    return s._replace(conv=torch.randn_like(s.conv), ssm=torch.randn_like(s.ssm))
+
+
+@pytest.mark.parametrize("b,l,d,n,p,cs,g", SHAPES)
+def test_forward_equals_step_recurrence(b, l, d, n, p, cs, g):
+    m = Mamba2(d, d_state=n, headdim=p, chunk_size=cs, ngroups=g)
+    x = torch.randn(b, l, d)
+    s0 = random_state(m, b)
+    with torch.no_grad():
+        y, s = m(x, s0)
+        y_ref, s_ref = loop(m, x, s0)
+    assert (y - y_ref).abs().max() <= TOL
+    assert (s.ssm - s_ref.ssm).abs().max() <= TOL
+    assert (s.conv - s_ref.conv).abs().max() <= TOL
+
+
+def test_ssd_chunked_matches_sequential_reference():
+    b, l, h, p, n, g = 2, 50, 4, 8, 6, 2
+    x, a = torch.randn(b, l, h, p), -torch.rand(b, l, h) * 2
+    bb, cc, s0 = torch.randn(b, l, g, n), torch.randn(b, l, g, n), torch.randn(b, h, p, n)
+    for cs in (1, 7, 16, 64):
+        y, f = ssd_chunked(x, a, bb, cc, cs, s0)
+        y_ref, f_ref = ssd_sequential(x, a, bb, cc, s0)
+        assert (y - y_ref).abs().max() <= TOL and (f - f_ref).abs().max() <= TOL, cs
+
+
+def test_long_sequence_strong_decay_is_finite():
+    """The segment sums must not overflow: large dt*A over a long sequence."""
+    b, l, h, p, n = 1, 2048, 2, 4, 4
+    x, a = torch.randn(b, l, h, p), -torch.rand(b, l, h) * 20
+    bb, cc = torch.randn(b, l, 1, n), torch.randn(b, l, 1, n)
+    y, f = ssd_chunked(x, a, bb, cc, 256)
+    y_ref, f_ref = ssd_sequential(x, a, bb, cc)
+    assert torch.isfinite(y).all() and (y - y_ref).abs().max() <= TOL
+
+
+def test_split_sequence_carrying_state_equals_one_pass():
+    m = Mamba2(32, d_state=16, headdim=8, chunk_size=16)
+    x = torch.randn(2, 70, 32)
+    with torch.no_grad():
+        y, s = m(x)
+        y1, s1 = m(x[:, :23])
+        y2, s2 = m(x[:, 23:], s1)
+    assert (torch.cat([y1, y2], 1) - y).abs().max() <= TOL
+    assert (s2.ssm - s.ssm).abs().max() <= TOL and (s2.conv - s.conv).abs().max() <= TOL
+
+
+def test_every_parameter_gets_gradient_and_gradient_flows_through_time():
+    m = Mamba2(32, d_state=16, headdim=8, chunk_size=16)
+    x = torch.randn(2, 40, 32, requires_grad=True)
+    y, _ = m(x)
+    y[:, -1].square().sum().backward()
+    for name in ("A_log", "dt_bias", "D", "conv1d.weight", "conv1d.bias", "in_proj.weight", "out_proj.weight", "norm.weight"):
+        grad = m.get_parameter(name).grad
+        assert grad is not None and grad.abs().sum() > 0, name
+    # the loss at the last step depends on the input at step 0: the state carries gradient across 39 steps
+    assert x.grad[:, 0].abs().sum() > 0
+
+
+def test_init_follows_upstream():
+    m = Mamba2(64, headdim=16, dt_min=0.001, dt_max=0.1)
+    a = torch.exp(m.A_log)
+    assert ((a >= 1) & (a <= 16)).all()
+    dt = torch.nn.functional.softplus(m.dt_bias)
+    assert ((dt >= 1e-4 * 0.999) & (dt <= 0.1 * 1.001)).all()
+    assert torch.equal(m.D, torch.ones_like(m.D))
+
+
+def test_bad_input_names_shapes():
+    with pytest.raises(ValueError, match=r"d_model \* expand = 30 \* 2 = 60 is not divisible by headdim=16"):
+        Mamba2(30, headdim=16)
+    m = Mamba2(32, d_state=16, headdim=8)
+    with pytest.raises(ValueError, match=r"expected x of shape \(B, L, d_model\) with d_model=32, got \(2, 5, 31\)"):
+        m(torch.randn(2, 5, 31))
+    with pytest.raises(ValueError, match=r"got \(2, 32\)"):
+        m(torch.randn(2, 32))
+    with pytest.raises(ValueError, match=r"\(B, d_model\)"):
+        m.step(torch.randn(2, 1, 32), m.init_state(2))
+    with pytest.raises(ValueError, match=r"expected conv=\(3, 96, 3\), ssm=\(3, 8, 8, 16\)"):
+        m.step(torch.randn(3, 32), m.init_state(2))
+    other = Mamba2(32, d_state=8, headdim=8)
+    with pytest.raises(ValueError, match="do not match"):
+        m(torch.randn(2, 4, 32), other.init_state(2))
+
+
+def test_forcing_mamba_ssm_without_it_is_an_error():
+    from mtil.nn.mamba2 import HAS_MAMBA_SSM
+
+    if HAS_MAMBA_SSM:
+        pytest.skip("mamba_ssm is installed here; the error path needs it absent")
+    with pytest.raises(ValueError, match="mamba_ssm"):
+        Mamba2(32, headdim=8, kernel="mamba_ssm")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_paths_agree_with_reference():
+    m = Mamba2(64, d_state=32, headdim=16, chunk_size=32).cuda()
+    x = torch.randn(2, 100, 64, device="cuda")
+    s0 = random_state(m, 2)
+    with torch.no_grad():
+        y, s = m(x, s0)
+        y_ref, s_ref = loop(m, x, s0)
+        m.kernel = "torch"
+        y_t, _ = m(x, s0)
+    assert (y - y_ref).abs().max() <= 1e-3 and (y - y_t).abs().max() <= 1e-3

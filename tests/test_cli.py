@@ -1,0 +1,147 @@
+"""The training service end to end through the real CLI (``cli_main``), in a temporary working directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from conftest import REPO, mlflow_client, tiny_fit_args
+from datamodules.episodes import write_episode
+from mtil.cli import cli_main, main
+
+
+def runs(client):
+    exps = [e.experiment_id for e in client.search_experiments()]
+    return client.search_runs(exps)
+
+
+def last_ckpts(root: Path) -> list[Path]:
+    return sorted(root.glob("*/last.ckpt"))
+
+
+def test_fit_logs_run_and_resume_continues_it(workdir):
+    cli_main(tiny_fit_args(epochs=2))
+    client = mlflow_client()
+    (run,) = runs(client)
+    rid = run.info.run_id
+    assert "val/loss" in run.data.metrics and "train/loss_step" in run.data.metrics
+    arts = {a.path for a in client.list_artifacts(rid)}
+    assert {"config.yaml", "normalization.json", "environment.json", "last"} <= arts
+    assert any(a.path.endswith(".ckpt") for a in client.list_artifacts(rid, "last"))
+    assert run.data.params["model.backbone.d_model"] == "16"
+    best = run.data.tags["mtil.best_checkpoint"]
+    assert any(a.path == best for a in client.list_artifacts(rid, best.split("/")[0]))
+    steps_before = [m.step for m in client.get_metric_history(rid, "val/loss")]
+    ckpt_dir = workdir / "checkpoints" / "memory_cue" / rid
+    assert (ckpt_dir / "last.ckpt").is_file()
+    assert torch.load(ckpt_dir / "last.ckpt", weights_only=False)["mtil_mlflow"]["run_id"] == rid
+
+    cli_main(tiny_fit_args(epochs=4, extra=["--ckpt_path", "last"]))
+    (run2,) = runs(client)  # no new run
+    assert run2.info.run_id == rid and run2.info.status == "FINISHED"
+    steps_after = [m.step for m in client.get_metric_history(rid, "val/loss")]
+    assert len(steps_after) == 4 and steps_after[:2] == steps_before and steps_after[2] > steps_before[-1]
+    assert torch.load(ckpt_dir / "last.ckpt", weights_only=False)["global_step"] == 2 * steps_before[-1] + 2
+
+    # resuming by MLflow run id works too
+    cli_main(tiny_fit_args(epochs=5, extra=["--ckpt_path", rid]))
+    assert len(runs(client)) == 1
+    assert len(client.get_metric_history(rid, "val/loss")) == 5
+
+
+def final_weights(root: Path) -> dict[str, torch.Tensor]:
+    (path,) = last_ckpts(root)
+    return torch.load(path, weights_only=False)["state_dict"]
+
+
+def test_interrupted_then_resumed_equals_uninterrupted(workdir):
+    fixed = ["--model.schedule_steps", "24", "--trainer.deterministic", "true"]
+    cli_main(tiny_fit_args(epochs=4, extra=fixed + ["--checkpoint.root_dir", "ck_full"]))
+    cli_main(tiny_fit_args(epochs=2, extra=fixed + ["--checkpoint.root_dir", "ck_resumed"]))
+    cli_main(tiny_fit_args(epochs=4, extra=fixed + ["--checkpoint.root_dir", "ck_resumed", "--ckpt_path", "last"]))
+    a, b = final_weights(workdir / "ck_full"), final_weights(workdir / "ck_resumed")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_unknown_config_key_is_named(workdir, capsys):
+    with pytest.raises(SystemExit):
+        cli_main(tiny_fit_args(extra=["--model.backbone.d_modle", "8"]))
+    assert "d_modle" in capsys.readouterr().err
+    bad = workdir / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"base": str(REPO / "conf" / "memory.yaml"), "model": {"lerning_rate": 1.0}}))
+    with pytest.raises(SystemExit):
+        cli_main(["fit", "--config", str(bad)])
+    assert "lerning_rate" in capsys.readouterr().err
+
+
+def episodes_config(workdir: Path, data_dir: str) -> Path:
+    cfg = {
+        "trainer": {"max_epochs": 1, "enable_progress_bar": False, "enable_model_summary": False},
+        "checkpoint": {"root_dir": "checkpoints/episodes"},
+        "data": {"class_path": "datamodules.base.EpisodeDataModule", "init_args": {"data_dir": data_dir, "batch_size": 2}},
+        "model": {"chunk_size": 4, "backbone": {"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8}},
+    }
+    path = workdir / "episodes.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_missing_data_directory_is_named(workdir):
+    cfg = episodes_config(workdir, "no/such/dir")
+    with pytest.raises(FileNotFoundError, match="no/such/dir"):
+        cli_main(["fit", "--config", str(cfg)])
+
+
+def test_checkpoint_of_other_dimensions_is_refused(workdir):
+    cli_main(tiny_fit_args(epochs=1))
+    (ckpt,) = last_ckpts(workdir / "checkpoints" / "memory_cue")
+    before = ckpt.read_bytes()
+    with pytest.raises(ValueError, match=r"last.ckpt: checkpoint was made for another model .*checkpoint \(.*\) vs model \("):
+        cli_main(tiny_fit_args(epochs=2, extra=["--model.backbone.d_model", "32", "--ckpt_path", str(ckpt)]))
+    assert ckpt.read_bytes() == before
+    assert len(runs(mlflow_client())) == 1 or all(r.info.status != "RUNNING" for r in runs(mlflow_client()))
+
+
+def test_non_finite_loss_stops_and_keeps_what_was_written(workdir):
+    good, bad = workdir / "good", workdir / "bad"
+    rng = np.random.default_rng(0)
+    for d, poison in ((good, False), (bad, True)):
+        d.mkdir()
+        for i in range(4):
+            state = rng.normal(size=(10, 3)).astype(np.float32)
+            if poison and i == 1:
+                state[3, 0] = np.inf
+            write_episode(d / f"episode_{i}.hdf5", rng.normal(size=(10, 2)), {"qpos": state})
+    cli_main(["fit", "--config", str(episodes_config(workdir, str(good)))])
+    (ok_run,) = runs(mlflow_client())
+    (ckpt,) = last_ckpts(workdir / "checkpoints" / "episodes")
+    before = ckpt.read_bytes()
+    with pytest.raises(FloatingPointError, match=r"non-finite training loss .* NOT finite"):
+        cli_main(["fit", "--config", str(episodes_config(workdir, str(bad))), "--data.init_args.val_fraction", "0"])
+    assert ckpt.read_bytes() == before
+    client = mlflow_client()
+    assert client.get_run(ok_run.info.run_id).info.status == "FINISHED"
+    assert "val/loss" in client.get_run(ok_run.info.run_id).data.metrics
+    failed = [r for r in runs(client) if r.info.run_id != ok_run.info.run_id]
+    assert [r.info.status for r in failed] == ["FAILED"]
+
+
+def test_help_lists_verbs(capsys):
+    main(["--help"])
+    out = capsys.readouterr().out
+    for verb in ("fit", "validate", "test", "predict"):
+        assert verb in out
+    with pytest.raises(SystemExit, match="unknown verb"):
+        main(["frobnicate"])
+
+
+@pytest.mark.parametrize("config", sorted(p.name for p in (REPO / "conf").glob("*.yaml")))
+def test_every_config_instantiates(workdir, config):
+    cli = cli_main(["--config", str(REPO / "conf" / config), "--trainer.logger", "false"], run=False)
+    assert cli.model.policy is not None and cli.datamodule is not None
