@@ -8,6 +8,11 @@ trainer:
     class_path: mtil.tracking.MTILMLFlowLogger
     init_args:
       experiment_name: memory_cue
+  callbacks:
+    - class_path: callbacks.rollout.RolloutCallback
+      init_args:
+        every_n_epochs: 10
+        episodes: 50
 checkpoint:
   root_dir: checkpoints/memory_cue
 data:

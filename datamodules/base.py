@@ -137,8 +137,8 @@ class EpisodeDataModule(L.LightningDataModule):
     def action_dim(self) -> int:
         return self.raw_spec()[2]
 
-    def make_env(self) -> Any:
-        """A simulator matching this data for rollouts, or None when there is none."""
+    def env_factory(self) -> Callable[..., Any] | None:
+        """A picklable ``(render_mode=None) -> gymnasium.Env`` matching this data for rollouts, or None."""
         return None
 
     # --------------------------------------------------------------------------------------------- lifecycle

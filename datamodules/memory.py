@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
@@ -19,7 +21,7 @@ class MemoryDataModule(EpisodeDataModule):
     """``num_episodes`` scripted demonstrations of one memory task, stored as episode files in ``data_dir``.
 
     Generation is resumable (missing episodes only) and refuses a directory made with other task settings.
-    Episode i uses seed ``gen_seed + i``; rollouts evaluate on seeds from 10**6 up, never seen in training.
+    Episode i uses seed ``gen_seed + i``; rollouts draw large random seeds (``mtil.evaluate.episode_seeds``).
 
     Args:
         task, n_targets, cue_steps, delay, dwell, obs_noise: see ``MemoryTaskEnv``.
@@ -51,11 +53,12 @@ class MemoryDataModule(EpisodeDataModule):
         self.num_episodes, self.gen_seed = num_episodes, gen_seed
         MemoryTaskEnv(**self.env_kwargs)  # validate the settings now, not after the data loaders start
 
-    def make_env(self, render_mode: str | None = None) -> MemoryTaskEnv:
-        return MemoryTaskEnv(**self.env_kwargs, render_mode=render_mode)
+    def env_factory(self) -> Callable[..., MemoryTaskEnv]:
+        """A picklable ``(render_mode=None) -> env`` for rollouts (also in worker processes)."""
+        return partial(MemoryTaskEnv, **self.env_kwargs)
 
     def raw_spec(self) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]], int]:
-        env = self.make_env()
+        env = MemoryTaskEnv(**self.env_kwargs)
         return {"state": env.observation_space.shape}, {}, int(env.action_space.shape[0])
 
     def manifest(self) -> dict[str, Any]:
@@ -81,7 +84,7 @@ class MemoryDataModule(EpisodeDataModule):
         if not todo:
             return
         print(f"Generating {len(todo)} {self.env_kwargs['task']!r} demonstrations in {self.data_dir} ...")
-        env = self.make_env()
+        env = MemoryTaskEnv(**self.env_kwargs)
         for i in tqdm(todo, desc=f"memory/{self.env_kwargs['task']}", unit="episode"):
             obs, actions, info = run_expert(env, self.gen_seed + i)
             if not info["success"]:

@@ -9,6 +9,7 @@ id; a resumed fit continues in the same MLflow run.
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +76,7 @@ def trainer_defaults() -> dict[str, Any]:
 def expand_base_configs(argv: list[str]) -> list[str]:
     """Replace ``--config FILE`` whose YAML has a ``base:`` key by the chain base..., FILE (without the key)."""
     out: list[str] = []
+    loaded: set[Path] = set()
     i = 0
     while i < len(argv):
         arg = argv[i]
@@ -87,22 +89,28 @@ def expand_base_configs(argv: list[str]) -> list[str]:
             out.append(arg)
             i += 1
             continue
-        out.extend(_config_chain(Path(value), seen=()))
+        out.extend(_config_chain(Path(value), stack=(), loaded=loaded))
     return out
 
 
-def _config_chain(path: Path, seen: tuple[Path, ...]) -> list[str]:
+def _config_chain(path: Path, stack: tuple[Path, ...], loaded: set[Path]) -> list[str]:
+    """A base already loaded by an earlier ``--config`` is not loaded again, so that
+    ``--config memory_lstm.yaml --config memory_sequence.yaml`` keeps the LSTM (both have base memory.yaml)."""
     if not path.is_file():
         return ["--config", str(path)]  # let LightningCLI report the missing file
-    if path.resolve() in seen:
+    key = path.resolve()
+    if key in stack:
         raise SystemExit(f"error: config {path} includes itself through 'base:'")
+    if key in loaded:
+        return []
+    loaded.add(key)
     data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict) or "base" not in data:
         return ["--config", str(path)]
     base = data.pop("base")
     chain = []
     for b in [base] if isinstance(base, str) else base:
-        chain += _config_chain((path.parent / b), seen + (path.resolve(),))
+        chain += _config_chain((path.parent / b), stack + (key,), loaded)
     # jsonargparse accepts a YAML string in place of a file name
     return chain + ["--config", yaml.safe_dump(data, sort_keys=False)] if data else chain
 
@@ -110,6 +118,7 @@ def _config_chain(path: Path, seen: tuple[Path, ...]) -> list[str]:
 def cli_main(args: list[str] | None = None, run: bool = True) -> MTILCLI:
     """Entry point for the Lightning verbs; ``args`` lets tests drive the CLI from Python."""
     argv = expand_base_configs(list(sys.argv[1:] if args is None else args))
+    warnings.filterwarnings("ignore", message=".*args parameter is intended to run from within Python.*")
     return MTILCLI(
         MTILModule,
         None,
@@ -129,6 +138,7 @@ VERBS = {
     "validate": "validation loss of a checkpoint (LightningCLI)",
     "test": "test loss of a checkpoint (LightningCLI)",
     "predict": "predict action chunks with a checkpoint (LightningCLI)",
+    "evaluate": "closed-loop rollouts of a checkpoint: python -m mtil evaluate --ckpt_path PATH --episodes 50",
 }
 
 
@@ -146,5 +156,10 @@ def main(argv: list[str] | None = None) -> None:
     verb = argv[0]
     if verb in LIGHTNING_VERBS:
         cli_main(argv)
+        return
+    if verb == "evaluate":
+        from mtil.evaluate import main as evaluate_main
+
+        evaluate_main(argv[1:])
         return
     raise SystemExit(f"error: unknown verb {verb!r}\n\n{usage()}")

@@ -47,6 +47,9 @@ class MTILPolicy(nn.Module):
             raise ValueError(f"MTILPolicy: observation keys must be non-empty and contain no '.', got {bad}")
         backbone = backbone or BackboneConfig()
         encoder = encoder or EncoderConfig()
+        # what it takes to rebuild this policy elsewhere (rollout worker processes)
+        self.init_kwargs = dict(obs_spec=dict(obs_spec), action_dim=action_dim, chunk_size=chunk_size, history=history,
+                                backbone=backbone, encoder=encoder)
         self.obs_spec = {k: tuple(int(d) for d in s) for k, s in obs_spec.items()}
         self.action_dim, self.chunk_size, self.history = action_dim, chunk_size, history
         self.window = parse_history(history)

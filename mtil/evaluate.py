@@ -1,0 +1,152 @@
+"""``python -m mtil evaluate``: closed-loop rollouts of a checkpoint outside training.
+
+The environment is rebuilt from the data module recorded in the checkpoint (``--set key=value`` overrides its
+arguments, e.g. ``--set delay=40``); the policy carries its own normalisation. Prints a summary with a 95%
+confidence interval, writes it as JSON (``--output``), and logs it to MLflow as a child of the training run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from mtil.rollout import AggregationConfig, run_episodes_parallel, summarize
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """Evaluation seeds drawn from ``seed``: disjoint in practice from the small seeds demonstrations use."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(episodes, dtype=np.uint32)]
+
+
+def parse_sets(pairs: list[str]) -> dict[str, Any]:
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise SystemExit(f"error: --set expects key=value, got {pair!r}")
+        k, v = pair.split("=", 1)
+        out[k] = yaml.safe_load(v)
+    return out
+
+
+def data_module_from_checkpoint(ckpt: dict[str, Any], path: str, overrides: dict[str, Any]) -> Any:
+    hp = dict(ckpt.get("datamodule_hyper_parameters") or {})
+    class_path = hp.pop("_class_path", None)
+    hp.pop("_instantiator", None)
+    if not class_path:
+        raise SystemExit(f"error: {path} records no data module; it was not trained through `python -m mtil fit`")
+    module, _, name = class_path.rpartition(".")
+    cls = getattr(importlib.import_module(module), name)
+    unknown = sorted(set(overrides) - set(hp))
+    if unknown:
+        raise SystemExit(f"error: --set {unknown}: not arguments of {class_path} (known: {sorted(hp)})")
+    return cls(**{**hp, **overrides})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m mtil evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ckpt_path", required=True, help="checkpoint file, 'last', or an MLflow run id")
+    p.add_argument("--checkpoint_root", default="checkpoints", help="where 'last' and run ids are looked up")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0, help="seed from which the episode seeds are drawn")
+    p.add_argument("--output", help="write the summary as JSON here")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a data-module argument")
+    p.add_argument("--aggregation", choices=["temporal", "chunk"], default="temporal")
+    p.add_argument("--m", type=float, default=0.01, help="temporal ensembling weight exp(-m*i)")
+    p.add_argument("--query_every", type=int, default=None, help="chunk mode: steps between queries (default K)")
+    p.add_argument("--max_steps", type=int, default=None)
+    p.add_argument("--num_workers", type=int, default=0)
+    p.add_argument("--timeout_s", type=float, default=3600.0)
+    p.add_argument("--video", action="store_true", help="record the first episode")
+    p.add_argument("--no_mlflow", action="store_true", help="do not log to MLflow")
+    return p
+
+
+def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: argparse.Namespace, video: Path | None) -> str | None:
+    import mlflow
+
+    from callbacks.checkpointing import CKPT_RUN_KEY
+    from mtil.tracking import resolve_tracking_uri
+
+    info = ckpt.get(CKPT_RUN_KEY) or {}
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or info.get("tracking_uri") or resolve_tracking_uri()
+    client = mlflow.MlflowClient(uri)
+    parent = info.get("run_id")
+    if parent:
+        exp_id = client.get_run(parent).info.experiment_id
+    else:
+        exp = client.get_experiment_by_name("mtil_evaluate")
+        exp_id = exp.experiment_id if exp else client.create_experiment("mtil_evaluate")
+    tags = {"mtil.kind": "evaluate", "mtil.checkpoint": str(args.ckpt_path)}
+    if parent:
+        tags["mlflow.parentRunId"] = parent
+    run = client.create_run(exp_id, run_name=f"evaluate-{Path(args.ckpt_path).stem}", tags=tags)
+    rid = run.info.run_id
+    for k, v in {"episodes": args.episodes, "seed": args.seed, "aggregation": args.aggregation, "m": args.m,
+                 "query_every": args.query_every, "overrides": json.dumps(parse_sets(args.set))}.items():
+        client.log_param(rid, k, str(v))
+    client.log_metric(rid, "eval/success_rate", summary["success_rate"])
+    client.log_metric(rid, "eval/success_ci95_low", summary["success_ci95"][0])
+    client.log_metric(rid, "eval/success_ci95_high", summary["success_ci95"][1])
+    client.log_metric(rid, "eval/mean_return", summary["mean_return"])
+    client.log_metric(rid, "eval/mean_length", summary["mean_length"])
+    client.log_metric(rid, "eval/errors", summary["errors"])
+    for i, v in enumerate(summary["stage_success"]):
+        client.log_metric(rid, f"eval/stage_{i}_success", v)
+    client.log_dict(rid, summary, "evaluation.json")
+    if video is not None:
+        client.log_artifact(rid, str(video), "rollouts")
+    client.set_terminated(rid)
+    if parent:
+        client.set_tag(parent, "mtil.last_eval_success_rate", f"{summary['success_rate']:.4f}")
+    return rid
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = build_parser().parse_args(argv)
+    from mtil.checkpoints import load_checkpoint, resolve_ckpt_path
+    from mtil.module import MTILModule
+    from mtil.video import write_video
+
+    path = resolve_ckpt_path(args.ckpt_path, args.checkpoint_root)
+    args.ckpt_path = str(path)
+    ckpt = load_checkpoint(path)
+    dm = data_module_from_checkpoint(ckpt, str(path), parse_sets(args.set))
+    factory = dm.env_factory()
+    if factory is None:
+        raise SystemExit(f"error: {type(dm).__name__} (from {path}) has no simulator to evaluate in")
+    module = MTILModule.load_from_checkpoint(path, map_location="cpu")
+    agg = AggregationConfig(args.aggregation, args.m, args.query_every)
+    t0 = time.monotonic()
+    results, frames = run_episodes_parallel(
+        module.policy, factory, episode_seeds(args.seed, args.episodes), agg, args.max_steps,
+        args.num_workers, args.timeout_s, record_first=args.video,
+    )
+    summary = summarize(results)
+    summary.update({"checkpoint": str(path), "seconds": time.monotonic() - t0, "seed": args.seed,
+                    "aggregation": vars(agg), "data_module": type(dm).__name__, "overrides": parse_sets(args.set)})
+    lo, hi = summary["success_ci95"]
+    print(f"{path}: success {summary['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}) over {summary['episodes']} episodes; "
+          f"stages {[round(s, 3) for s in summary['stage_success']]}; mean return {summary['mean_return']:.3f}; "
+          f"mean length {summary['mean_length']:.1f}; errors {summary['errors']}; {summary['seconds']:.1f} s")
+    with tempfile.TemporaryDirectory() as tmp:
+        video = None
+        if frames and len(frames) > 1:
+            video = write_video(Path(tmp) / "episode_0.mp4", frames)
+        if not args.no_mlflow:
+            summary["mlflow_run_id"] = log_to_mlflow(ckpt, summary, args, video)
+    if args.output:
+        out = Path(args.output)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp_out = out.with_name(f".{out.name}.tmp{os.getpid()}")
+        tmp_out.write_text(json.dumps(summary, indent=1))
+        os.replace(tmp_out, out)
+    return summary

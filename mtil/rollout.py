@@ -1,0 +1,221 @@
+"""Closed-loop episodes of a policy: env -> policy.step -> aggregator -> env, batched over episodes.
+
+All episodes of a call run in lockstep: one batched ``policy.step`` per time step for every live episode, one
+``ActionAggregator`` over the batch. The recurrent state sees every observation, also on steps where chunk
+execution does not use a new chunk (the history is the point of MTIL). Used by the rollout callback and by
+``python -m mtil evaluate``; ``run_episodes_parallel`` spreads seeds over worker processes with a deadline.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import math
+import multiprocessing as mp
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from mtil.aggregation import ActionAggregator
+from mtil.policy import MTILPolicy
+
+EnvFactory = Callable[..., Any]  # (render_mode=None) -> gymnasium.Env
+
+
+@dataclass
+class AggregationConfig:
+    """How chunks become actions in control (see ``mtil.aggregation``)."""
+
+    mode: Literal["temporal", "chunk"] = "temporal"
+    m: float = 0.01
+    query_every: int | None = None
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool = False
+    stage_success: list[bool] = field(default_factory=list)
+    ret: float = 0.0
+    length: int = 0
+    error: str | None = None
+
+
+def obs_for_policy(obs: Any, policy: MTILPolicy) -> dict[str, np.ndarray]:
+    """Environment observation -> {policy key: array}. A bare array feeds a policy with a single vector key."""
+    if isinstance(obs, Mapping):
+        return {k: np.asarray(obs[k]) for k in policy.obs_spec}
+    keys = list(policy.obs_spec)
+    if len(keys) != 1:
+        raise ValueError(f"environment returned an array but the policy expects keys {keys}")
+    return {keys[0]: np.asarray(obs)}
+
+
+def run_episodes(
+    policy: MTILPolicy,
+    make_env: EnvFactory,
+    seeds: Sequence[int],
+    aggregation: AggregationConfig | None = None,
+    max_steps: int | None = None,
+    record_first: bool = False,
+    deadline: float | None = None,
+) -> tuple[list[EpisodeResult], list[np.ndarray]]:
+    """Run one episode per seed; returns the results and, if ``record_first``, the frames of the first episode.
+
+    An environment that raises is reported in its ``EpisodeResult.error``; the other episodes go on.
+    ``deadline`` (a ``time.monotonic()`` value) stops every episode still running as a timeout.
+    """
+    agg_cfg = aggregation or AggregationConfig()
+    policy = policy.eval()
+    device = next(policy.parameters()).device
+    results = [EpisodeResult(int(s)) for s in seeds]
+    envs: list[Any] = []
+    obs: list[Any] = []
+    live = []
+    frames: list[np.ndarray] = []
+    for i, seed in enumerate(seeds):
+        try:
+            env = make_env(render_mode="rgb_array" if record_first and i == 0 else None)
+            o, _ = env.reset(seed=int(seed))
+            envs.append(env)
+            obs.append(obs_for_policy(o, policy))
+            live.append(True)
+        except Exception as e:  # noqa: BLE001 - a broken environment must not stop the others
+            results[i].error = f"reset: {type(e).__name__}: {e}"
+            envs.append(None)
+            obs.append(None)
+            live.append(False)
+    if not any(live):
+        return results, frames
+    template = next(o for o in obs if o is not None)
+    obs = [o if o is not None else template for o in obs]
+    horizon = max_steps or max((getattr(e, "horizon", 0) or 0) for e in envs if e is not None) or 1000
+    state = policy.init_state(len(seeds), device=device)
+    agg = ActionAggregator(policy.chunk_size, agg_cfg.mode, agg_cfg.m, agg_cfg.query_every)
+    if record_first and live[0]:
+        frames.append(np.asarray(envs[0].render()))
+    for _ in range(horizon):
+        if not any(live):
+            break
+        if deadline is not None and time.monotonic() > deadline:
+            for i in range(len(seeds)):
+                if live[i]:
+                    results[i].error, live[i] = "timeout", False
+            break
+        batch = {k: torch.as_tensor(np.stack([o[k] for o in obs]), device=device) for k in policy.obs_spec}
+        chunk, state = policy.step(batch, state)
+        actions = agg(chunk if agg.needs_query() else None).cpu().numpy()
+        for i, env in enumerate(envs):
+            if not live[i]:
+                continue
+            try:
+                o, r, terminated, truncated, info = env.step(actions[i])
+                obs[i] = obs_for_policy(o, policy)
+                res = results[i]
+                res.ret += float(r)
+                res.length += 1
+                res.success = bool(info.get("success", False))
+                res.stage_success = [bool(s) for s in info.get("stage_success", [res.success])]
+                if record_first and i == 0:
+                    frames.append(np.asarray(env.render()))
+                if terminated or truncated:
+                    live[i] = False
+            except Exception as e:  # noqa: BLE001
+                results[i].error = f"step: {type(e).__name__}: {e}"
+                live[i] = False
+    for env in envs:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:  # noqa: BLE001
+                pass
+    return results, frames
+
+
+def _worker(policy_state: tuple[dict, dict], make_env: EnvFactory, seeds: list[int], agg: AggregationConfig,
+            max_steps: int | None, timeout_s: float) -> list[EpisodeResult]:
+    torch.set_num_threads(1)
+    kwargs, state_dict = policy_state
+    policy = MTILPolicy(**kwargs)
+    policy.load_state_dict(state_dict)
+    results, _ = run_episodes(policy, make_env, seeds, agg, max_steps, deadline=time.monotonic() + timeout_s)
+    return results
+
+
+def run_episodes_parallel(
+    policy: MTILPolicy,
+    make_env: EnvFactory,
+    seeds: Sequence[int],
+    aggregation: AggregationConfig | None = None,
+    max_steps: int | None = None,
+    num_workers: int = 0,
+    timeout_s: float = 600.0,
+    record_first: bool = False,
+) -> tuple[list[EpisodeResult], list[np.ndarray]]:
+    """``run_episodes`` in this process (num_workers=0) or split over spawned worker processes.
+
+    A worker that dies or outlives ``timeout_s`` is reported in the results of its episodes, never a hang.
+    """
+    aggregation = aggregation or AggregationConfig()
+    seeds = [int(s) for s in seeds]
+    deadline = time.monotonic() + timeout_s
+    if num_workers <= 0:
+        return run_episodes(policy, make_env, seeds, aggregation, max_steps, record_first, deadline)
+    frames: list[np.ndarray] = []
+    head: list[EpisodeResult] = []
+    if record_first and seeds:  # the recorded episode runs here, the rest in workers
+        head, frames = run_episodes(policy, make_env, seeds[:1], aggregation, max_steps, True, deadline)
+        seeds = seeds[1:]
+    cpu_state = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+    parts = [p for p in np.array_split(np.array(seeds, dtype=np.int64), num_workers) if len(p)]
+    results: dict[int, EpisodeResult] = {}
+    pool = cf.ProcessPoolExecutor(max_workers=len(parts), mp_context=mp.get_context("spawn"))
+    try:
+        futures = {pool.submit(_worker, (policy.init_kwargs, cpu_state), make_env, p.tolist(), aggregation, max_steps,
+                               max(deadline - time.monotonic(), 1.0)): p.tolist() for p in parts}
+        for fut, part in futures.items():
+            try:
+                for r in fut.result(timeout=max(deadline - time.monotonic(), 0.1) + 30):
+                    results[r.seed] = r
+            except cf.TimeoutError:
+                for s in part:
+                    results[s] = EpisodeResult(s, error="timeout: worker did not finish")
+            except Exception as e:  # noqa: BLE001 - includes BrokenProcessPool when a worker dies
+                msg = f"worker failed: {type(e).__name__}: {e}"
+                for s in part:
+                    results[s] = EpisodeResult(s, error=msg)
+    finally:
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            if proc.is_alive():
+                proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+    return head + [results[s] for s in seeds], frames
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """Success rate with a 95% Wilson interval, per-stage success, mean return and length, error count."""
+    ok = [r for r in results if r.error is None]
+    n = len(results)
+    k = sum(r.success for r in results)
+    p = k / n if n else 0.0
+    z = 1.959964
+    denom = 1 + z * z / max(n, 1)
+    centre = (p + z * z / (2 * max(n, 1))) / denom
+    half = z * math.sqrt(p * (1 - p) / max(n, 1) + z * z / (4 * max(n, 1) ** 2)) / denom
+    n_stages = max((len(r.stage_success) for r in results), default=0)
+    stage = [sum(r.stage_success[j] for r in results if len(r.stage_success) > j) / max(n, 1) for j in range(n_stages)]
+    return {
+        "episodes": n,
+        "success_rate": p,
+        "success_ci95": [max(centre - half, 0.0), min(centre + half, 1.0)],
+        "stage_success": stage,
+        "mean_return": float(np.mean([r.ret for r in ok])) if ok else float("nan"),
+        "mean_length": float(np.mean([r.length for r in ok])) if ok else float("nan"),
+        "errors": n - len(ok),
+        "error_messages": sorted({r.error for r in results if r.error})[:5],
+        "episodes_detail": [asdict(r) for r in results],
+    }
