@@ -3,7 +3,7 @@
 # python -m mtil fit --config conf/memory.yaml
 seed_everything: 0
 trainer:
-  max_epochs: 40
+  max_epochs: 80
   logger:
     class_path: mtil.tracking.MTILMLFlowLogger
     init_args:

@@ -71,6 +71,7 @@ class MemoryTaskEnv(gym.Env):
         self.stages_done = 0
         self.at_home_since = 0  # sequence: step at which the agent last arrived home
         self.going_home = False
+        self.touched = False  # expert bookkeeping: reached the centre of the last completed target
         self.failed = False
         return self._obs(), self._info()
 
@@ -111,6 +112,8 @@ class MemoryTaskEnv(gym.Env):
                 reward = float(not self.failed)
         else:
             expected = self.stages_done
+            if self.going_home and not self.touched:
+                self.touched = bool(np.linalg.norm(self.pos - self.targets[self.stages_done - 1]) < 1e-4)
             if self.going_home:
                 if np.linalg.norm(self.pos - HOME) < self.reach:
                     self.going_home = False
@@ -120,6 +123,7 @@ class MemoryTaskEnv(gym.Env):
                 if hit == expected:
                     self.stages_done += 1
                     self.going_home = True
+                    self.touched = False
                     reward = 1.0
                 else:
                     self.failed = True
@@ -133,6 +137,10 @@ class MemoryTaskEnv(gym.Env):
         """The scripted expert: privileged access to the cue and the stage counter."""
         if self.task == "cue":
             goal = self.targets[self.cue] if self.go else HOME
+        elif self.going_home and not self.touched:
+            # the stage counts on entering the target's radius, but the expert goes on to its centre, so the
+            # demonstrations pass the boundary with a margin rather than turning exactly on it
+            goal = self.targets[self.stages_done - 1]
         elif self.going_home:
             goal = HOME
         elif self.stages_done < self.n_targets and self.t - self.at_home_since >= self.dwell:
