@@ -139,6 +139,7 @@ VERBS = {
     "test": "test loss of a checkpoint (LightningCLI)",
     "predict": "predict action chunks with a checkpoint (LightningCLI)",
     "evaluate": "closed-loop rollouts of a checkpoint: python -m mtil evaluate --ckpt_path PATH --episodes 50",
+    "generate": "scripted demonstrations: python -m mtil generate act --task sim_transfer_cube --episodes 50 --out DIR",
 }
 
 
@@ -161,5 +162,10 @@ def main(argv: list[str] | None = None) -> None:
         from mtil.evaluate import main as evaluate_main
 
         evaluate_main(argv[1:])
+        return
+    if verb == "generate":
+        from mtil.generate import main as generate_main
+
+        generate_main(argv[1:])
         return
     raise SystemExit(f"error: unknown verb {verb!r}\n\n{usage()}")

@@ -143,5 +143,17 @@ def test_help_lists_verbs(capsys):
 
 @pytest.mark.parametrize("config", sorted(p.name for p in (REPO / "conf").glob("*.yaml")))
 def test_every_config_instantiates(workdir, config):
-    cli = cli_main(["--config", str(REPO / "conf" / config), "--trainer.logger", "false"], run=False)
+    args = ["--config", str(REPO / "conf" / config), "--trainer.logger", "false", "--model.encoder.pretrained", "false"]
+    cli = cli_main(args, run=False)  # pretrained weights would need the network
     assert cli.model.policy is not None and cli.datamodule is not None
+
+
+def test_validate_and_predict_from_checkpoint(workdir):
+    cli_main(tiny_fit_args(epochs=1))
+    (ckpt,) = last_ckpts(workdir / "checkpoints" / "memory_cue")
+    base = tiny_fit_args()[1:]  # the same config, without the verb
+    cli = cli_main(["validate", *base, "--ckpt_path", str(ckpt)])
+    assert "val/loss" in cli.trainer.callback_metrics
+    cli = cli_main(["predict", *base, "--ckpt_path", str(ckpt), "--trainer.logger", "false"])
+    preds = cli.trainer.predict_loop.predictions
+    assert preds and preds[0].ndim == 4 and preds[0].shape[2:] == (8, 2)  # (B, L, K, A)

@@ -81,3 +81,13 @@ def test_bad_observations_name_key_and_shape():
         p({"state": torch.randn(2, 3, 4)})
     with pytest.raises(ValueError, match=r"history must be"):
         policy(history="window=0")
+
+
+def test_timm_vit_dinov2_builds_without_network():
+    spec = {"top": [3, 28, 28]}
+    enc = EncoderConfig(image_backbone="vit_small_patch14_dinov2", pretrained=False, frozen=True, image_features=8,
+                        timm_kwargs={"img_size": 28})
+    p = policy(obs_spec=spec, encoder=enc)
+    with torch.no_grad():
+        pred, _ = p({"top": torch.rand(1, 3, 3, 28, 28)})
+    assert pred.shape == (1, 3, 4, 3) and torch.isfinite(pred).all()

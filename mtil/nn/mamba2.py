@@ -152,8 +152,8 @@ class Mamba2(nn.Module):
         xh, b, c, dt, a = self._ssm_inputs(xbc, dt)  # (B, L, H, P), (B, L, G, N) x2, (B, L, H), (H,)
         if self._use_fused(x):
             y, ssm_state = mamba_chunk_scan_combined(
-                xh, dt.to(xh.dtype), a, b, c, self.chunk_size,
-                initial_states=state.ssm, return_final_states=True,
+                xh.contiguous(), dt.to(xh.dtype).contiguous(), a, b.contiguous(), c.contiguous(), self.chunk_size,
+                initial_states=state.ssm.contiguous(), return_final_states=True,
             )
             ssm_state = ssm_state.float()
         else:

@@ -59,6 +59,7 @@ def ssd_chunked(
     ngroups, dstate = b.shape[2], b.shape[3]
     q = nheads // ngroups
     x, a, b, c = x.float(), a.float(), b.float(), c.float()
+    chunk_size = min(chunk_size, seqlen)  # short sequences (history windows) need no padding to a full chunk
     pad = (-seqlen) % chunk_size
     if pad:
         # Zero input and zero log-decay: padded steps neither write to nor decay the state.
@@ -116,12 +117,14 @@ def ssd_step(x: Tensor, a: Tensor, b: Tensor, c: Tensor, state: Tensor) -> tuple
     Returns:
         y: (b, h, p) in x's dtype; the new fp32 state (b, h, p, n).
     """
-    q = x.size(1) // b.size(1)
-    b = b.float().repeat_interleave(q, dim=1)  # (b, h, n)
-    c = c.float().repeat_interleave(q, dim=1)
-    state = state * torch.exp(a.float())[..., None, None] + x.float()[..., None] * b[:, :, None, :]
-    y = (state @ c[..., None])[..., 0]  # (b, h, p)
-    return y.to(x.dtype), state
+    bsz, nheads, headdim = x.shape
+    g, n = b.shape[1], b.shape[2]
+    q = nheads // g
+    # heads viewed as (g, q) so the group projections broadcast instead of being copied per head
+    s = state.view(bsz, g, q, headdim, n) * torch.exp(a.float()).view(bsz, g, q, 1, 1)
+    s = s + x.float().view(bsz, g, q, headdim, 1) * b.float().view(bsz, g, 1, 1, n)
+    y = (s @ c.float().view(bsz, g, 1, n, 1)).view(bsz, nheads, headdim)  # (b, h, p)
+    return y.to(x.dtype), s.view(bsz, nheads, headdim, n)
 
 
 def ssd_sequential(

@@ -1,0 +1,9 @@
+# conf/act_lowdim.yaml on sim_insertion.
+base: [act_insertion.yaml, act_lowdim.yaml]
+checkpoint:
+  root_dir: checkpoints/act_sim_insertion_lowdim
+data:
+  class_path: datamodules.act.ACTDataModule
+  init_args:
+    data_dir: data/act/sim_insertion_lowdim
+    task: sim_insertion

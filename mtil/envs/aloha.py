@@ -1,0 +1,191 @@
+"""The ACT simulated ALOHA tasks (bimanual ViperX in MuJoCo): ``sim_transfer_cube`` and ``sim_insertion``.
+
+Built on the assets and task classes of the ``gym-aloha`` package, with dm_control. Two differences from its
+``AlohaEnv``: the end-effector (mocap) variant is available for scripted demonstrations, and only the cameras
+that are asked for are rendered, at the asked size, with cheap render settings (no shadows, no multisampling:
+~22 ms instead of ~117 ms per 480x640 frame on a CPU). Object poses are set per episode from a seed, never
+through gym-aloha's module-level ``BOX_POSE``.
+
+Observations: {"qpos": (14,), "qvel": (14,), "env_state": (7,) cube or (14,) peg + socket, <camera>: (3, H, W)
+uint8}. Actions (joint mode): 14 = per arm 6 joint targets + 1 normalised gripper command (0 closed, 1 open).
+Reward is contact-based with maximum 4; ``info["success"]`` is ACT's criterion (max reward 4 over the episode),
+``info["final_success"]`` requires reward 4 at the current step (a cube touched and dropped is not a success).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+
+# Headless rendering: EGL unless the user chose (MuJoCo reads this when it is first imported).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+TASKS = ("sim_transfer_cube", "sim_insertion")
+EPISODE_LEN = 400  # ACT: 400 steps of DT = 0.02 s for both scripted tasks
+MAX_REWARD = 4
+ENV_STATE_DIM = {"sim_transfer_cube": 7, "sim_insertion": 14}
+
+
+def sample_object_poses(task: str, seed: int) -> np.ndarray:
+    """Object pose(s) at reset, from ACT's fixed ranges (gym-aloha's samplers, seeded)."""
+    from gym_aloha.utils import sample_box_pose, sample_insertion_pose
+
+    if task == "sim_transfer_cube":
+        return sample_box_pose(seed)
+    return np.concatenate(sample_insertion_pose(seed))
+
+
+def fast_render_settings(physics: Any) -> None:
+    physics.model.vis.quality.shadowsize = 0
+    physics.model.vis.quality.offsamples = 0
+
+
+def fix_mocap_welds(physics: Any) -> None:
+    """MuJoCo >= 3 softens weld constraints per body (MuJoCo issue 1483), so the grippers' orientation barely
+    tracks the mocap bodies and scripted grasps fail. Making the rotational inverse weight of both gripper links
+    equal to the translational one restores tracking (used in the end-effector physics only)."""
+    for side in ("left", "right"):
+        body = physics.model.name2id(f"vx300s_{side}/gripper_link", "body")
+        physics.model.body_invweight0[body, 1] = physics.model.body_invweight0[body, 0]
+
+
+def _make_tasks():
+    """Task classes on top of gym-aloha's, created lazily so that importing this module needs no simulator."""
+    from gym_aloha.tasks import sim, sim_end_effector
+
+    class _CameraMixin:
+        cameras: Sequence[str] = ()
+        height, width = 480, 640
+        object_poses: np.ndarray | None = None
+
+        def get_observation(self, physics):  # only what is asked for
+            obs = {"qpos": self.get_qpos(physics), "qvel": self.get_qvel(physics),
+                   "env_state": physics.data.qpos.copy()[16:], "images": {}}
+            for cam in self.cameras:
+                obs["images"][cam] = physics.render(height=self.height, width=self.width, camera_id=cam)
+            if hasattr(physics.data, "mocap_pos") and physics.model.nmocap:
+                obs["mocap_pose_left"] = np.concatenate([physics.data.mocap_pos[0], physics.data.mocap_quat[0]])
+                obs["mocap_pose_right"] = np.concatenate([physics.data.mocap_pos[1], physics.data.mocap_quat[1]])
+                obs["gripper_ctrl"] = physics.data.ctrl.copy()
+            return obs
+
+    class JointTask(_CameraMixin, sim.TransferCubeTask):
+        def __init__(self, task: str, random=None):
+            super().__init__(random=random)
+            self.task_name = task
+
+        def initialize_episode(self, physics):
+            from gym_aloha.constants import START_ARM_POSE
+
+            n_obj = 7 if self.task_name == "sim_transfer_cube" else 14
+            with physics.reset_context():
+                physics.named.data.qpos[:16] = START_ARM_POSE
+                np.copyto(physics.data.ctrl, START_ARM_POSE)
+                physics.named.data.qpos[-n_obj:] = self.object_poses
+            sim.BimanualViperXTask.initialize_episode(self, physics)
+
+        def get_reward(self, physics):
+            cls = sim.TransferCubeTask if self.task_name == "sim_transfer_cube" else sim.InsertionTask
+            return cls.get_reward(self, physics)
+
+    class EETask(_CameraMixin, sim_end_effector.TransferCubeEndEffectorTask):
+        def __init__(self, task: str, random=None):
+            super().__init__(random=random)
+            self.task_name = task
+
+        def initialize_episode(self, physics):
+            self.initialize_robots(physics)
+            n_obj = 7 if self.task_name == "sim_transfer_cube" else 14
+            np.copyto(physics.data.qpos[16 : 16 + n_obj], self.object_poses)
+            sim_end_effector.BimanualViperXEndEffectorTask.initialize_episode(self, physics)
+
+        def get_reward(self, physics):
+            cls = (sim_end_effector.TransferCubeEndEffectorTask if self.task_name == "sim_transfer_cube"
+                   else sim_end_effector.InsertionEndEffectorTask)
+            return cls.get_reward(self, physics)
+
+    return JointTask, EETask
+
+
+class AlohaEnv(gym.Env):
+    """Gymnasium wrapper of one ALOHA task in joint (``mode="joint"``) or end-effector (``mode="ee"``) control.
+
+    Args:
+        task: ``sim_transfer_cube`` or ``sim_insertion``.
+        cameras: cameras rendered into the observation (``top``, ``angle``, ``left_pillar``, ...); none for low-dim.
+        height, width: camera resolution.
+        mode: ``joint`` (the benchmark and its rollouts) or ``ee`` (mocap control for scripted demonstrations).
+        render_mode: ``rgb_array`` makes ``render()`` return the ``top`` camera (for videos).
+        horizon: steps per episode.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, task: str = "sim_transfer_cube", cameras: Sequence[str] = (), height: int = 480, width: int = 640,
+                 mode: Literal["joint", "ee"] = "joint", render_mode: str | None = None, horizon: int = EPISODE_LEN) -> None:
+        if task not in TASKS:
+            raise ValueError(f"AlohaEnv: task must be one of {TASKS}, got {task!r}")
+        from dm_control import mujoco
+        from dm_control.rl import control
+        from gym_aloha.constants import ASSETS_DIR, DT
+
+        self.task_name, self.mode, self.render_mode, self.horizon = task, mode, render_mode, horizon
+        self.cameras, self.height, self.width = list(cameras), height, width
+        stem = task.removeprefix("sim_")
+        xml = ASSETS_DIR / (f"bimanual_viperx_end_effector_{stem}.xml" if mode == "ee" else f"bimanual_viperx_{stem}.xml")
+        physics = mujoco.Physics.from_xml_path(str(xml))
+        fast_render_settings(physics)
+        if mode == "ee":
+            fix_mocap_welds(physics)
+        joint_cls, ee_cls = _make_tasks()
+        self._task = (ee_cls if mode == "ee" else joint_cls)(task)
+        self._task.cameras, self._task.height, self._task.width = self.cameras, height, width
+        self._env = control.Environment(physics, self._task, float("inf"), control_timestep=DT, flat_observation=False)
+        spaces = {"qpos": gym.spaces.Box(-np.inf, np.inf, (14,), np.float32),
+                  "qvel": gym.spaces.Box(-np.inf, np.inf, (14,), np.float32),
+                  "env_state": gym.spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM[task],), np.float32)}
+        spaces.update({c: gym.spaces.Box(0, 255, (3, height, width), np.uint8) for c in self.cameras})
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-np.inf, np.inf, (14 if mode == "joint" else 16,), np.float32)
+        self.raw_obs: dict[str, Any] = {}
+
+    @property
+    def physics(self) -> Any:
+        return self._env.physics
+
+    def _format(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
+        self.raw_obs = raw
+        obs = {"qpos": raw["qpos"].astype(np.float32), "qvel": raw["qvel"].astype(np.float32),
+               "env_state": raw["env_state"].astype(np.float32)}
+        for cam in self.cameras:
+            obs[cam] = np.ascontiguousarray(raw["images"][cam].transpose(2, 0, 1))
+        return obs
+
+    def _info(self, reward: float) -> dict[str, Any]:
+        return {"success": self.max_reward >= MAX_REWARD, "final_success": reward >= MAX_REWARD,
+                "max_reward": self.max_reward,
+                "stage_success": [self.max_reward >= k for k in range(1, MAX_REWARD + 1)]}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        poses = (options or {}).get("object_poses")
+        self._task.object_poses = np.asarray(poses) if poses is not None else sample_object_poses(
+            self.task_name, int(self.np_random.integers(2**31)) if seed is None else seed)
+        self.t, self.max_reward = 0, 0.0
+        ts = self._env.reset()
+        return self._format(ts.observation), self._info(0.0)
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        ts = self._env.step(np.asarray(action, np.float64))
+        reward = float(ts.reward or 0.0)
+        self.t += 1
+        self.max_reward = max(self.max_reward, reward)
+        truncated = self.t >= self.horizon
+        return self._format(ts.observation), reward, False, truncated, self._info(reward)
+
+    def render(self) -> np.ndarray:
+        return self.physics.render(height=240, width=320, camera_id="top")

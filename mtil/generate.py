@@ -1,0 +1,38 @@
+"""``python -m mtil generate``: scripted demonstrations written in the dataset layouts users already have.
+
+    python -m mtil generate act --task sim_transfer_cube --episodes 50 --out data/act/sim_transfer_cube
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m mtil generate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="benchmark", required=True)
+    act = sub.add_parser("act", help="ACT's simulated ALOHA tasks, in ACT's episode_{i}.hdf5 layout")
+    act.add_argument("--task", choices=["sim_transfer_cube", "sim_insertion"], required=True)
+    act.add_argument("--episodes", type=int, default=50, help="successful episodes wanted in --out")
+    act.add_argument("--out", required=True, help="directory; a re-run continues after the episodes already there")
+    act.add_argument("--cameras", nargs="*", default=["top"], help="cameras to render (none for low-dim only)")
+    act.add_argument("--height", type=int, default=480)
+    act.add_argument("--width", type=int, default=640)
+    act.add_argument("--compression", choices=["gzip", "lzf"], default=None, help="compress the image datasets")
+    act.add_argument("--no_env_state", action="store_true", help="leave out /observations/env_state")
+    act.add_argument("--seed", type=int, default=0, help="seed of the first episode's object pose")
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = build_parser().parse_args(argv)
+    if args.benchmark == "act":
+        from datamodules.act import generate_act_episodes
+
+        stats = generate_act_episodes(args.task, args.episodes, args.out, args.cameras, args.height, args.width,
+                                      args.compression, env_state=not args.no_env_state, seed=args.seed)
+        print(json.dumps(stats, indent=1))
+        return stats
+    raise SystemExit(f"unknown benchmark {args.benchmark!r}")

@@ -1,0 +1,94 @@
+"""ACT / ALOHA: scripted generation in ACT's layout, reading ACT's files, headless rollouts, bad input."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from datamodules.act import ACTDataModule, generate_act_episodes
+from datamodules.base import EpisodeDataModule
+from datamodules.batch import ACTION, OBS
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("act")
+    stats = generate_act_episodes("sim_transfer_cube", 1, out, cameras=("top",), height=48, width=64)
+    return out, stats
+
+
+def test_generation_writes_acts_layout(generated):
+    out, stats = generated
+    assert stats["written"] == 1 and stats["success_rate"] == 1.0
+    with h5py.File(out / "episode_0.hdf5", "r") as f:
+        assert bool(f.attrs["sim"]) is True
+        assert f["action"].shape == (400, 14) and f["action"].dtype == np.float32
+        assert f["observations/qpos"].shape == (400, 14) and f["observations/qvel"].shape == (400, 14)
+        assert f["observations/images/top"].shape == (400, 48, 64, 3) and f["observations/images/top"].dtype == np.uint8
+        assert f["observations/env_state"].shape == (400, 7)
+        assert f["observations/images/top"][()].std() > 5  # a real rendered scene, not a blank buffer
+    # a re-run continues after the episodes already there: none is missing
+    assert generate_act_episodes("sim_transfer_cube", 1, out, ("top",), 48, 64)["written"] == 0
+
+
+def write_act_file(path, T=30, action_dim=14, cams=("top",)):
+    """An episode as ACT's own record_sim_episodes.py writes it (float64 arrays, HWC uint8 images)."""
+    with h5py.File(path, "w") as root:
+        root.attrs["sim"] = True
+        obs = root.create_group("observations")
+        img = obs.create_group("images")
+        for c in cams:
+            img.create_dataset(c, data=np.random.randint(0, 255, (T, 24, 32, 3), dtype=np.uint8), chunks=(1, 24, 32, 3))
+        obs.create_dataset("qpos", data=np.random.randn(T, 14))
+        obs.create_dataset("qvel", data=np.random.randn(T, 14))
+        root.create_dataset("action", data=np.random.randn(T, action_dim))
+
+
+def test_data_module_reads_acts_own_files(tmp_path):
+    for i in range(3):
+        write_act_file(tmp_path / f"episode_{i}.hdf5", T=20 + i)
+    dm = ACTDataModule(str(tmp_path), obs_mode="images", cameras=["top"], image_size=(12, 16), generate=False,
+                       num_episodes=3, batch_size=2, augment=True)
+    assert dm.obs_spec == {"qpos": [14], "top": [3, 12, 16]} and dm.action_dim == 14
+    dm.prepare_data()
+    dm.setup()
+    batch = next(iter(dm.train_dataloader()))
+    assert batch[OBS]["top"].shape[2:] == (3, 12, 16) and batch[OBS]["top"].dtype == torch.uint8
+    assert batch[ACTION].shape[-1] == 14 and dm.stats["qpos"]["mean"].shape == (14,)
+
+
+def test_headless_rollout_of_a_few_steps():
+    from mtil.envs.aloha import AlohaEnv
+
+    env = AlohaEnv("sim_insertion", cameras=("top",), height=48, width=64)
+    obs, info = env.reset(seed=3)
+    assert obs["top"].shape == (3, 48, 64) and obs["env_state"].shape == (14,)
+    for _ in range(3):
+        obs, r, term, trunc, info = env.step(obs["qpos"])
+    assert set(info) >= {"success", "final_success", "stage_success"} and not info["success"]
+    assert env.render().shape == (240, 320, 3)
+
+
+def test_bad_input_names_file_and_key(tmp_path):
+    write_act_file(tmp_path / "episode_0.hdf5")
+    with pytest.raises(KeyError, match=r"camera 'wrist' not in the episodes \(has: \['top'\]\)"):
+        _ = ACTDataModule(str(tmp_path), cameras=["wrist"], generate=False).obs_spec
+    other = tmp_path / "other"
+    other.mkdir()
+    write_act_file(other / "episode_0.hdf5")
+    write_act_file(other / "episode_1.hdf5", action_dim=16)
+    dm = EpisodeDataModule(str(other), lowdim_keys=["qpos"], val_fraction=0)
+    with pytest.raises(ValueError, match=r"episode_1.hdf5: 'action' has shape \(30, 16\), expected \(T, 14\)"):
+        dm.setup()
+    trunc = tmp_path / "trunc"
+    trunc.mkdir()
+    write_act_file(trunc / "episode_0.hdf5")
+    data = (tmp_path / "episode_0.hdf5").read_bytes()
+    (trunc / "episode_1.hdf5").write_bytes(data[: len(data) // 2])
+    dm = EpisodeDataModule(str(trunc), lowdim_keys=["qpos"], val_fraction=0)
+    with pytest.raises(OSError, match=r"episode_1.hdf5: .*truncated"):
+        dm.setup()
