@@ -27,7 +27,8 @@ from mtil.video import write_video
 class RolloutCallback(L.Callback):
     """
     Args:
-        every_n_epochs: run after every n-th validation epoch (0: only at the end of fit).
+        every_n_epochs: run at the end of validation when the training epoch count is a multiple of n
+            (so n should be a multiple of ``trainer.check_val_every_n_epoch``); 0: only at the end of fit.
         episodes: episodes per evaluation, on the same seeds each time.
         seed: the episode seeds are drawn from it (as ``python -m mtil evaluate --seed`` does).
         aggregation: temporal ensembling or chunk execution.
@@ -100,6 +101,7 @@ class RolloutCallback(L.Callback):
             "rollout/errors": float(summary["errors"]),
         }
         metrics.update({f"rollout/stage_{i}_success": v for i, v in enumerate(summary["stage_success"])})
+        metrics.update({f"rollout/{k}": v for k, v in summary.items() if k.endswith("_success_rate") and k != "success_rate"})
         self._log_metrics(trainer, metrics)
         if frames and len(frames) > 1:
             self._log_video(trainer, frames)

@@ -13,7 +13,7 @@ trainer:
   callbacks:
     - class_path: callbacks.rollout.RolloutCallback
       init_args:
-        every_n_epochs: 20  # validation epochs, i.e. every 100 training epochs here
+        every_n_epochs: 100  # training epochs (rollouts run at the end of a validation epoch)
         episodes: 50
 checkpoint:
   root_dir: checkpoints/act_sim_transfer_cube

@@ -1,12 +1,12 @@
 # conf/act.yaml with low-dimensional observations (qpos + object pose): trains on a CPU.
 base: act.yaml
 trainer:
-  max_epochs: 300
+  max_epochs: 100  # transfer cube: 90-100% rollout success from epoch 50 on (benchmarks/RESULTS.md)
   check_val_every_n_epoch: 10
   callbacks:
     - class_path: callbacks.rollout.RolloutCallback
       init_args:
-        every_n_epochs: 10
+        every_n_epochs: 50
         episodes: 50
 checkpoint:
   root_dir: checkpoints/act_sim_transfer_cube_lowdim

@@ -101,6 +101,9 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: argparse.
     client.log_metric(rid, "eval/errors", summary["errors"])
     for i, v in enumerate(summary["stage_success"]):
         client.log_metric(rid, f"eval/stage_{i}_success", v)
+    for k, v in summary.items():
+        if k.endswith("_success_rate") and k != "success_rate":
+            client.log_metric(rid, f"eval/{k}", v)
     client.log_dict(rid, summary, "evaluation.json")
     if video is not None:
         client.log_artifact(rid, str(video), "rollouts")
@@ -134,7 +137,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     summary.update({"checkpoint": str(path), "seconds": time.monotonic() - t0, "seed": args.seed,
                     "aggregation": vars(agg), "data_module": type(dm).__name__, "overrides": parse_sets(args.set)})
     lo, hi = summary["success_ci95"]
-    print(f"{path}: success {summary['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}) over {summary['episodes']} episodes; "
+    extra = "".join(f"{k}: {v:.1%}; " for k, v in summary.items() if k.endswith("_success_rate") and k != "success_rate")
+    print(f"{path}: success {summary['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}) over {summary['episodes']} episodes; {extra}"
           f"stages {[round(s, 3) for s in summary['stage_success']]}; mean return {summary['mean_return']:.3f}; "
           f"mean length {summary['mean_length']:.1f}; errors {summary['errors']}; {summary['seconds']:.1f} s")
     with tempfile.TemporaryDirectory() as tmp:

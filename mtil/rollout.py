@@ -43,6 +43,7 @@ class EpisodeResult:
     ret: float = 0.0
     length: int = 0
     error: str | None = None
+    flags: dict[str, bool] = field(default_factory=dict)  # other boolean outcomes in info, e.g. final_success
 
 
 def obs_for_policy(obs: Any, policy: MTILPolicy) -> dict[str, np.ndarray]:
@@ -120,6 +121,7 @@ def run_episodes(
                 res.length += 1
                 res.success = bool(info.get("success", False))
                 res.stage_success = [bool(s) for s in info.get("stage_success", [res.success])]
+                res.flags = {k: bool(v) for k, v in info.items() if k.endswith("_success") and isinstance(v, (bool, np.bool_))}
                 if record_first and i == 0:
                     frames.append(np.asarray(env.render()))
                 if terminated or truncated:
@@ -208,9 +210,12 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     half = z * math.sqrt(p * (1 - p) / max(n, 1) + z * z / (4 * max(n, 1) ** 2)) / denom
     n_stages = max((len(r.stage_success) for r in results), default=0)
     stage = [sum(r.stage_success[j] for r in results if len(r.stage_success) > j) / max(n, 1) for j in range(n_stages)]
+    flag_names = sorted({k for r in results for k in r.flags})
+    flag_rates = {f"{k}_rate": sum(r.flags.get(k, False) for r in results) / max(n, 1) for k in flag_names}
     return {
         "episodes": n,
         "success_rate": p,
+        **flag_rates,
         "success_ci95": [max(centre - half, 0.0), min(centre + half, 1.0)],
         "stage_success": stage,
         "mean_return": float(np.mean([r.ret for r in ok])) if ok else float("nan"),

@@ -1,0 +1,115 @@
+"""Robosuite environments rebuilt from a Robomimic file's ``env_args``, with Robomimic's observation names.
+
+- Controller configs of robosuite <= 1.4 files are converted with robosuite's own
+  ``refactor_composite_controller_config``; robosuite 1.5 files pass through.
+- Observation names follow Robomimic: ``object`` is robosuite's ``object-state``; camera frames
+  ``<camera>_image`` are flipped upright (robosuite renders them upside down, Robomimic stores them upright)
+  and returned as (3, H, W) uint8.
+- Seeding: robosuite's placement samplers draw from NumPy's global generator, so ``reset(seed=s)`` seeds it.
+- ``info["success"]`` is the task's own ``_check_success()``; an episode ends at success, as in Robomimic.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Robomimic's rollout horizons (ph datasets; mh uses 500, Transport mh 1100)
+HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmTransport": 700, "ToolHang": 700}
+ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+
+
+def image_keys(obs_keys: Sequence[str]) -> list[str]:
+    return [k for k in obs_keys if k.endswith("_image")]
+
+
+def make_robosuite_kwargs(env_args: Mapping[str, Any], obs_keys: Sequence[str], render: bool = False) -> dict[str, Any]:
+    """``env_kwargs`` ready for ``robosuite.make``: new-style controllers, cameras as the observation keys need."""
+    from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
+
+    kwargs = copy.deepcopy(dict(env_args.get("env_kwargs", {})))
+    robots = kwargs.get("robots", ["Panda"])
+    robots = [robots] if isinstance(robots, str) else list(robots)
+    if "controller_configs" in kwargs:
+        kwargs["controller_configs"] = refactor_composite_controller_config(kwargs["controller_configs"], robots[0], ["right"])
+    cams = [k[: -len("_image")] for k in image_keys(obs_keys)]
+    kwargs.update(has_renderer=False, ignore_done=True, use_object_obs=True, use_camera_obs=bool(cams),
+                  has_offscreen_renderer=bool(cams) or render)
+    if cams:
+        kwargs["camera_names"] = cams
+        kwargs.setdefault("camera_heights", 84)
+        kwargs.setdefault("camera_widths", 84)
+    for key in ("env_name", "type", "env_version", "env_lang"):
+        kwargs.pop(key, None)
+    return kwargs
+
+
+class RobosuiteEnv(gym.Env):
+    """Gymnasium wrapper of a robosuite task with Robomimic's observation keys.
+
+    Args:
+        env_args: a Robomimic file's ``data.attrs["env_args"]`` (decoded): ``env_name``, ``env_kwargs``.
+        obs_keys: the observation keys to return (``robot0_eef_pos``, ``object``, ``agentview_image``, ...).
+        horizon: step limit (default: Robomimic's for the task).
+        render_mode: ``rgb_array`` makes ``render()`` return an upright ``agentview`` frame.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, env_args: Mapping[str, Any], obs_keys: Sequence[str], horizon: int | None = None,
+                 render_mode: str | None = None) -> None:
+        import robosuite
+
+        if "env_name" not in env_args:
+            raise ValueError(f"env_args has no 'env_name' (keys: {sorted(env_args)})")
+        self.env_name = env_args["env_name"]
+        self.obs_keys, self.render_mode = list(obs_keys), render_mode
+        self.horizon = horizon or HORIZONS.get(self.env_name, 500)
+        self._env = robosuite.make(self.env_name, **make_robosuite_kwargs(env_args, obs_keys, render_mode is not None))
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self._env.action_dim,), np.float32)
+        self.t = 0
+
+    @property
+    def sim(self) -> Any:
+        return self._env.sim
+
+    @property
+    def raw(self) -> Any:
+        return self._env
+
+    def _format(self, raw: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        out = {}
+        for k in self.obs_keys:
+            src = "object-state" if k == "object" else k
+            if src not in raw:
+                raise KeyError(f"{self.env_name}: robosuite gives no observation {k!r} (has: {sorted(raw)})")
+            v = np.asarray(raw[src])
+            out[k] = np.ascontiguousarray(v[::-1].transpose(2, 0, 1)) if k.endswith("_image") else v.astype(np.float32)
+        return out
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        if seed is not None:
+            np.random.seed(seed % 2**32)
+        raw = self._env.reset()
+        self.t = 0
+        return self._format(raw), {"success": False}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        raw, reward, _, _ = self._env.step(np.asarray(action, np.float64))
+        self.t += 1
+        success = bool(self._env._check_success())
+        return self._format(raw), float(reward), success, self.t >= self.horizon and not success, {"success": success}
+
+    def render(self) -> np.ndarray:
+        return self.sim.render(camera_name="agentview", height=128, width=128)[::-1]
+
+    def close(self) -> None:
+        self._env.close()
