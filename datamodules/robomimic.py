@@ -27,6 +27,10 @@ from datamodules.batch import ACTION, INDEX, OBS, pad_trajectories
 from datamodules.sampling import TrajectoryBatchSampler
 
 LOWDIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
+# per-step shapes of what ``generate_robomimic`` writes, so a config can be built before its file exists
+GENERATED_SHAPES = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,), "robot0_joint_pos": (7,),
+                    "agentview_image": (84, 84, 3), "robot0_eye_in_hand_image": (84, 84, 3)}
+OBJECT_DIM = {"Lift": 10, "PickPlaceCan": 14}
 
 
 def _open(path: Path) -> h5py.File:
@@ -117,31 +121,38 @@ class RobomimicDataModule(L.LightningDataModule):
             print(f"{self.path} does not exist: generating {self.generate_episodes} scripted {self.generate_task} demonstrations ...")
             generate_robomimic(self.generate_task, self.generate_episodes, self.path, images=self.generate_images)
 
-    @property
-    def obs_spec(self) -> dict[str, list[int]]:
-        self._ensure()
+    def _shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
+        """Per-step observation shapes and the action dim: from the file, or, before generation, from the generator."""
+        if not self.path.exists() and self.generate_task:
+            if self.generate_task not in OBJECT_DIM:
+                raise ValueError(f"generate_task must be one of {sorted(OBJECT_DIM)}, got {self.generate_task!r}")
+            return {**GENERATED_SHAPES, "object": (OBJECT_DIM[self.generate_task],)}, 7
         with _open(self.path) as f:
             names = demo_names(f, self.path)
             if not names:
                 raise ValueError(f"{self.path}: no demos under data/")
-            g = f[f"data/{names[0]}/obs"]
-            spec = {}
-            for k in self.obs_keys:
-                if k not in g:
-                    raise KeyError(f"{self.path}: unknown observation key {k!r} (data/{names[0]}/obs has: {sorted(g)})")
-                shape = g[k].shape[1:]
-                spec[k] = [shape[2], shape[0], shape[1]] if k.endswith("_image") else list(shape)
-            return spec
+            g = f[f"data/{names[0]}"]
+            return {k: tuple(v.shape[1:]) for k, v in g["obs"].items()}, int(g["actions"].shape[-1])
+
+    @property
+    def obs_spec(self) -> dict[str, list[int]]:
+        shapes, _ = self._shapes()
+        spec = {}
+        for k in self.obs_keys:
+            if k not in shapes:
+                raise KeyError(f"{self.path}: unknown observation key {k!r} (the demos' obs have: {sorted(shapes)})")
+            shape = shapes[k]
+            spec[k] = [shape[2], shape[0], shape[1]] if k.endswith("_image") else list(shape)
+        return spec
 
     @property
     def action_dim(self) -> int:
-        self._ensure()
-        with _open(self.path) as f:
-            return int(f[f"data/{demo_names(f, self.path)[0]}/actions"].shape[-1])
+        return self._shapes()[1]
 
     @property
     def env_args(self) -> dict[str, Any]:
-        self._ensure()
+        if not self.path.exists() and self.generate_task:
+            return default_env_args(self.generate_task, any(k.endswith("_image") for k in self.obs_keys))
         return read_env_args(self.path)
 
     def prepare_data(self) -> None:
@@ -169,6 +180,7 @@ class RobomimicDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
+        self._ensure()
         spec = self.obs_spec
         with _open(self.path) as f:
             train, valid = self._split(f)

@@ -139,7 +139,7 @@ VERBS = {
     "test": "test loss of a checkpoint (LightningCLI)",
     "predict": "predict action chunks with a checkpoint (LightningCLI)",
     "evaluate": "closed-loop rollouts of a checkpoint: python -m mtil evaluate --ckpt_path PATH --episodes 50",
-    "generate": "scripted demonstrations: python -m mtil generate act --task sim_transfer_cube --episodes 50 --out DIR",
+    "generate": "scripted demonstrations: python -m mtil generate {act,robomimic} --task TASK --episodes N --out PATH",
 }
 
 

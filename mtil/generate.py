@@ -1,6 +1,7 @@
 """``python -m mtil generate``: scripted demonstrations written in the dataset layouts users already have.
 
     python -m mtil generate act --task sim_transfer_cube --episodes 50 --out data/act/sim_transfer_cube
+    python -m mtil generate robomimic --task Lift --episodes 200 --out data/robomimic/lift/low_dim.hdf5
 """
 
 from __future__ import annotations
@@ -23,6 +24,12 @@ def build_parser() -> argparse.ArgumentParser:
     act.add_argument("--compression", choices=["gzip", "lzf"], default=None, help="compress the image datasets")
     act.add_argument("--no_env_state", action="store_true", help="leave out /observations/env_state")
     act.add_argument("--seed", type=int, default=0, help="seed of the first episode's object pose")
+    rm = sub.add_parser("robomimic", help="robosuite tasks with scripted OSC policies, in the Robomimic HDF5 layout")
+    rm.add_argument("--task", choices=["Lift", "PickPlaceCan"], required=True)
+    rm.add_argument("--episodes", type=int, default=200, help="successful demonstrations to write")
+    rm.add_argument("--out", required=True, help="the HDF5 file (written atomically)")
+    rm.add_argument("--images", action="store_true", help="also store agentview and eye-in-hand 84x84 images")
+    rm.add_argument("--seed", type=int, default=0)
     return p
 
 
@@ -33,6 +40,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
         stats = generate_act_episodes(args.task, args.episodes, args.out, args.cameras, args.height, args.width,
                                       args.compression, env_state=not args.no_env_state, seed=args.seed)
+        print(json.dumps(stats, indent=1))
+        return stats
+    if args.benchmark == "robomimic":
+        from datamodules.robomimic import generate_robomimic
+
+        stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed)
         print(json.dumps(stats, indent=1))
         return stats
     raise SystemExit(f"unknown benchmark {args.benchmark!r}")

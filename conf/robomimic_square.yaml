@@ -1,0 +1,15 @@
+# conf/robomimic_lift.yaml on NutAssemblySquare. There is no scripted Square policy yet: point the path at a
+# robomimic file (square/ph/low_dim_v15.hdf5 or square/mh/...).
+base: robomimic_lift.yaml
+trainer:
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: robomimic_square
+checkpoint:
+  root_dir: checkpoints/robomimic_square
+data:
+  class_path: datamodules.robomimic.RobomimicDataModule
+  init_args:
+    path: data/robomimic/square/low_dim.hdf5
+    generate_task: null

@@ -1,0 +1,135 @@
+"""Robomimic files (both controller-config generations, filter keys, low-dim and image keys), robosuite rollouts."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from datamodules.batch import ACTION, OBS
+from datamodules.robomimic import RobomimicDataModule, generate_robomimic
+
+pytestmark = pytest.mark.sim
+
+OLD_CONTROLLER = {  # robosuite <= 1.4 style, as in robomimic's v1.4 files
+    "type": "OSC_POSE", "input_max": 1, "input_min": -1, "output_max": [0.05, 0.05, 0.05, 0.5, 0.5, 0.5],
+    "output_min": [-0.05, -0.05, -0.05, -0.5, -0.5, -0.5], "kp": 150, "damping_ratio": 1, "impedance_mode": "fixed",
+    "kp_limits": [0, 300], "damping_ratio_limits": [0, 10], "position_limits": None, "orientation_limits": None,
+    "uncouple_pos_ori": True, "control_delta": True, "interpolation": None, "ramp_ratio": 0.2,
+}
+
+
+def write_robomimic(path, n=4, filters=True, images=False, old=True, env_args=True, empty_filter=False):
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        if env_args:
+            new = {**OLD_CONTROLLER, "input_type": "delta", "gripper": {"type": "GRIP"}}
+            ctrl = OLD_CONTROLLER if old else {"type": "BASIC", "body_parts": {"right": new}}
+            data.attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {
+                "robots": ["Panda"], "controller_configs": ctrl, "control_freq": 20, "has_renderer": False}})
+        total = 0
+        for i in range(n):
+            T = 10 + i
+            g = data.create_group(f"demo_{i}")
+            g.attrs["num_samples"] = T
+            g.create_dataset("actions", data=np.random.uniform(-1, 1, (T, 7)))
+            for grp in ("obs", "next_obs"):
+                g.create_dataset(f"{grp}/robot0_eef_pos", data=np.random.randn(T, 3))
+                g.create_dataset(f"{grp}/object", data=np.random.randn(T, 10))
+                if images:
+                    g.create_dataset(f"{grp}/agentview_image", data=np.random.randint(0, 255, (T, 84, 84, 3), dtype=np.uint8))
+            total += T
+        data.attrs["total"] = total
+        if filters:
+            m = f.create_group("mask")
+            m.create_dataset("train", data=np.array([] if empty_filter else [b"demo_0", b"demo_1", b"demo_2"]))
+            m.create_dataset("valid", data=np.array([b"demo_3"]))
+
+
+@pytest.mark.parametrize("filters", [True, False])
+@pytest.mark.parametrize("images", [False, True])
+def test_reads_robomimic_files(tmp_path, filters, images):
+    path = tmp_path / "d.hdf5"
+    write_robomimic(path, filters=filters, images=images)
+    keys = ["robot0_eef_pos", "object"] + (["agentview_image"] if images else [])
+    dm = RobomimicDataModule(str(path), obs_keys=keys, batch_size=2)
+    assert dm.action_dim == 7 and dm.obs_spec["object"] == [10]
+    dm.setup()
+    assert len(dm.train_set) == 3 and len(dm.val_set) == 1
+    if filters:
+        assert dm.val_set.demos == ["demo_3"]
+    batch = next(iter(dm.train_dataloader()))
+    assert batch[ACTION].shape[-1] == 7
+    if images:
+        assert batch[OBS]["agentview_image"].shape[2:] == (3, 84, 84) and batch[OBS]["agentview_image"].dtype == torch.uint8
+
+
+@pytest.mark.parametrize("old", [True, False])
+def test_rollout_from_env_args_both_controller_generations(tmp_path, old):
+    path = tmp_path / "d.hdf5"
+    write_robomimic(path, old=old)
+    dm = RobomimicDataModule(str(path), obs_keys=["robot0_eef_pos", "object", "agentview_image"][:2])
+    env = dm.env_factory()()
+    obs, _ = env.reset(seed=0)
+    assert obs["object"].shape == (10,)
+    for _ in range(3):
+        obs, r, term, trunc, info = env.step(np.zeros(7))
+    assert "success" in info
+    env.close()
+
+
+def test_upright_camera_observation(tmp_path):
+    from mtil.envs.robosuite_env import RobosuiteEnv
+
+    env = RobosuiteEnv({"env_name": "Lift", "env_kwargs": {"robots": ["Panda"]}}, ["agentview_image"])
+    obs, _ = env.reset(seed=0)
+    img = obs["agentview_image"]
+    assert img.shape == (3, 84, 84) and img.dtype == np.uint8
+    raw = env.raw._get_observations()["agentview_image"]
+    assert np.array_equal(img.transpose(1, 2, 0), raw[::-1])  # flipped upright
+    env.close()
+
+
+def test_generate_one_lift_episode(tmp_path):
+    out = tmp_path / "lift.hdf5"
+    stats = generate_robomimic("Lift", 1, out)
+    assert stats["written"] == 1 and stats["success_rate"] == 1.0
+    with h5py.File(out, "r") as f:
+        args = json.loads(f["data"].attrs["env_args"])
+        assert args["env_name"] == "Lift" and "controller_configs" in args["env_kwargs"]
+        g = f["data/demo_0"]
+        T = g.attrs["num_samples"]
+        assert g["actions"].shape == (T, 7) and np.abs(g["actions"][()]).max() <= 1
+        assert g["states"].shape[0] == T and g["dones"][-1] == 1 and f["data"].attrs["total"] == T
+        for k in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"):
+            assert g[f"obs/{k}"].shape[0] == T and g[f"next_obs/{k}"].shape[0] == T
+        assert list(f["mask/train"][()]) == [b"demo_0"]
+    # the recorded states replay to the same observations
+    from mtil.envs.robosuite_env import RobosuiteEnv
+
+    env = RobosuiteEnv(args, ["object"])
+    env.reset(seed=0)
+    with h5py.File(out, "r") as f:
+        env.sim.set_state_from_flattened(f["data/demo_0/states"][5])
+        env.sim.forward()
+        assert np.allclose(env.raw._get_observations(force_update=True)["object-state"][:3], f["data/demo_0/obs/object"][5][:3], atol=1e-4)
+
+
+def test_bad_input_names_file_and_key(tmp_path):
+    path = tmp_path / "d.hdf5"
+    write_robomimic(path)
+    with pytest.raises(KeyError, match=r"d.hdf5: unknown observation key 'robot0_eef_poss'"):
+        _ = RobomimicDataModule(str(path), obs_keys=["robot0_eef_poss"]).obs_spec
+    bad = tmp_path / "noargs.hdf5"
+    write_robomimic(bad, env_args=False)
+    with pytest.raises(KeyError, match=r"noargs.hdf5: no data.attrs\['env_args'\]"):
+        _ = RobomimicDataModule(str(bad), obs_keys=["object"]).env_args
+    empty = tmp_path / "empty.hdf5"
+    write_robomimic(empty, empty_filter=True)
+    with pytest.raises(ValueError, match=r"empty.hdf5: filter key mask/train is empty"):
+        RobomimicDataModule(str(empty), obs_keys=["object"]).setup()
+    with pytest.raises(FileNotFoundError, match="missing.hdf5"):
+        _ = RobomimicDataModule(str(tmp_path / "missing.hdf5"), obs_keys=["object"]).obs_spec
