@@ -8,7 +8,8 @@ normalisation statistics come from the training split only and end up in the pol
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -43,25 +44,41 @@ class EpisodeDataset(Dataset):
         return {OBS: obs, ACTION: torch.from_numpy(ep["action"]), INDEX: i}
 
 
-def compute_stats(dataset: EpisodeDataset) -> dict[str, dict[str, torch.Tensor]]:
-    """Per-dimension mean and std of the action and every low-dim key, over every step of the dataset."""
+def stats_from_arrays(episodes: Iterable[Mapping[str, np.ndarray]]) -> dict[str, dict[str, torch.Tensor]]:
+    """Per-dimension mean and std over every step of every episode, for each key of the (T, D) arrays given."""
     sums: dict[str, np.ndarray] = {}
     sqs: dict[str, np.ndarray] = {}
-    count = 0
-    for path in dataset.files:
-        ep = read_episode(path, dataset.lowdim_keys, (), dataset.action_dim)
-        arrays = {"action": ep["action"], **ep["lowdim"]}
+    counts: dict[str, int] = {}
+    for arrays in episodes:
         for k, v in arrays.items():
-            v64 = v.astype(np.float64)
+            v64 = np.asarray(v, np.float64)
             sums[k] = sums.get(k, 0.0) + v64.sum(0)
             sqs[k] = sqs.get(k, 0.0) + np.square(v64).sum(0)
-        count += len(ep["action"])
+            counts[k] = counts.get(k, 0) + len(v64)
     stats = {}
     for k in sums:
-        mean = sums[k] / count
-        std = np.sqrt(np.maximum(sqs[k] / count - mean**2, 0.0))
+        mean = sums[k] / counts[k]
+        std = np.sqrt(np.maximum(sqs[k] / counts[k] - mean**2, 0.0))
         stats[k] = {"mean": torch.tensor(mean, dtype=torch.float32), "std": torch.tensor(std, dtype=torch.float32)}
     return stats
+
+
+def compute_stats(dataset: EpisodeDataset) -> dict[str, dict[str, torch.Tensor]]:
+    """Statistics of the action and every low-dim key of an episode dataset (images are not read)."""
+
+    def arrays():
+        for path in dataset.files:
+            ep = read_episode(path, dataset.lowdim_keys, (), dataset.action_dim)
+            yield {"action": ep["action"], **ep["lowdim"]}
+
+    return stats_from_arrays(arrays())
+
+
+def trajectory_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int, num_workers: int) -> DataLoader:
+    """Whole-trajectory batches in the common padded layout, shuffled reproducibly per epoch."""
+    sampler = TrajectoryBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=seed)
+    return DataLoader(dataset, batch_sampler=sampler, collate_fn=pad_trajectories, num_workers=num_workers,
+                      persistent_workers=num_workers > 0)
 
 
 class EpisodeDataModule(L.LightningDataModule):
@@ -164,11 +181,7 @@ class EpisodeDataModule(L.LightningDataModule):
         self.stats = compute_stats(self.train_set)
 
     def _loader(self, dataset: EpisodeDataset, shuffle: bool) -> DataLoader:
-        sampler = TrajectoryBatchSampler(len(dataset), self.batch_size, shuffle=shuffle, seed=self.split_seed)
-        return DataLoader(
-            dataset, batch_sampler=sampler, collate_fn=pad_trajectories, num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
-        )
+        return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers)
 
     def train_dataloader(self) -> DataLoader:
         assert self.train_set is not None, "setup() first"

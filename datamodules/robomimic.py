@@ -23,8 +23,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from datamodules.batch import ACTION, INDEX, OBS, pad_trajectories
-from datamodules.sampling import TrajectoryBatchSampler
+from datamodules.base import stats_from_arrays, trajectory_loader
+from datamodules.batch import ACTION, INDEX, OBS
 
 LOWDIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
 # per-step shapes of what ``generate_robomimic`` writes, so a config can be built before its file exists
@@ -182,32 +182,17 @@ class RobomimicDataModule(L.LightningDataModule):
             return
         self._ensure()
         spec = self.obs_spec
+        lowdim = [k for k, s in spec.items() if len(s) == 1]
         with _open(self.path) as f:
             train, valid = self._split(f)
-            lowdim = [k for k, s in spec.items() if len(s) == 1]
-            sums = {k: 0.0 for k in [*lowdim, "action"]}
-            sqs = dict(sums)
-            n = 0
-            for d in train:
-                g = f[f"data/{d}"]
-                arrays = {"action": g["actions"][()], **{k: g[f"obs/{k}"][()] for k in lowdim}}
-                for k, v in arrays.items():
-                    v = v.astype(np.float64)
-                    sums[k] = sums[k] + v.sum(0)
-                    sqs[k] = sqs[k] + np.square(v).sum(0)
-                n += len(arrays["action"])
-        self.stats = {}
-        for k in sums:
-            mean = sums[k] / n
-            self.stats[k] = {"mean": torch.tensor(mean, dtype=torch.float32),
-                             "std": torch.tensor(np.sqrt(np.maximum(sqs[k] / n - mean**2, 0)), dtype=torch.float32)}
+            self.stats = stats_from_arrays(
+                {"action": f[f"data/{d}/actions"][()], **{k: f[f"data/{d}/obs/{k}"][()] for k in lowdim}} for d in train
+            )
         self.train_set = RobomimicDataset(self.path, train, self.obs_keys)
         self.val_set = RobomimicDataset(self.path, valid, self.obs_keys)
 
     def _loader(self, ds: RobomimicDataset, shuffle: bool) -> DataLoader:
-        sampler = TrajectoryBatchSampler(len(ds), self.batch_size, shuffle=shuffle, seed=self.split_seed)
-        return DataLoader(ds, batch_sampler=sampler, collate_fn=pad_trajectories, num_workers=self.num_workers,
-                          persistent_workers=self.num_workers > 0)
+        return trajectory_loader(ds, self.batch_size, shuffle, self.split_seed, self.num_workers)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, True)
