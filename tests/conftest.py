@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless simulator rendering, before any MuJoCo import
+
 import pytest
 import torch
 
