@@ -131,13 +131,15 @@ class ACTDataModule(EpisodeDataModule):
         val_fraction: float = 0.1,
         split_seed: int = 0,
         num_workers: int = 0,
+        bucket: bool = True,
     ) -> None:
         if obs_mode not in ("images", "lowdim"):
             raise ValueError(f"obs_mode must be 'images' or 'lowdim', got {obs_mode!r}")
         cams = list(cameras) if cameras is not None else (["top"] if obs_mode == "images" else [])
         keys = ["qpos"] if obs_mode == "images" else ["qpos", "env_state"]
         super().__init__(data_dir, lowdim_keys=keys, cameras=cams if obs_mode == "images" else [], image_size=image_size,
-                         batch_size=batch_size, val_fraction=val_fraction, split_seed=split_seed, num_workers=num_workers)
+                         batch_size=batch_size, val_fraction=val_fraction, split_seed=split_seed, num_workers=num_workers,
+                         bucket=bucket)
         self.save_hyperparameters()
         self.task, self.obs_mode, self.augment = task, obs_mode, augment
         self.num_episodes, self.generate, self.gen_seed, self.compression = num_episodes, generate, gen_seed, compression

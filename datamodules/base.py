@@ -32,6 +32,16 @@ class EpisodeDataset(Dataset):
     def __len__(self) -> int:
         return len(self.files)
 
+    def lengths(self) -> list[int]:
+        """Steps of every episode, from the file metadata only (no arrays read)."""
+        import h5py
+
+        out = []
+        for p in self.files:
+            with h5py.File(p, "r") as f:
+                out.append(int(f["action"].shape[0]))
+        return out
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         ep = read_episode(self.files[i], self.lowdim_keys, self.cameras, self.action_dim)
         obs: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in ep["lowdim"].items()}
@@ -74,9 +84,12 @@ def compute_stats(dataset: EpisodeDataset) -> dict[str, dict[str, torch.Tensor]]
     return stats_from_arrays(arrays())
 
 
-def trajectory_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int, num_workers: int) -> DataLoader:
-    """Whole-trajectory batches in the common padded layout, shuffled reproducibly per epoch."""
-    sampler = TrajectoryBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=seed)
+def trajectory_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int, num_workers: int,
+                      bucket: bool = True) -> DataLoader:
+    """Whole-trajectory batches in the common padded layout, shuffled reproducibly per epoch, length-bucketed
+    when ``bucket`` and the dataset can tell its lengths (``dataset.lengths()``)."""
+    lengths = dataset.lengths() if bucket and hasattr(dataset, "lengths") else None
+    sampler = TrajectoryBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=seed, lengths=lengths)
     return DataLoader(dataset, batch_sampler=sampler, collate_fn=pad_trajectories, num_workers=num_workers,
                       persistent_workers=num_workers > 0)
 
@@ -93,6 +106,7 @@ class EpisodeDataModule(L.LightningDataModule):
         val_fraction: share of episodes held out for validation (at least one when there are two or more).
         split_seed: seed of the train/validation split and of the per-epoch shuffling.
         num_workers: data-loader worker processes.
+        bucket: group trajectories of similar length into batches (less padding).
     """
 
     def __init__(
@@ -105,8 +119,10 @@ class EpisodeDataModule(L.LightningDataModule):
         val_fraction: float = 0.1,
         split_seed: int = 0,
         num_workers: int = 0,
+        bucket: bool = True,
     ) -> None:
         super().__init__()
+        self.bucket = bucket
         if not 0 <= val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
         self.data_dir = Path(data_dir)
@@ -181,7 +197,7 @@ class EpisodeDataModule(L.LightningDataModule):
         self.stats = compute_stats(self.train_set)
 
     def _loader(self, dataset: EpisodeDataset, shuffle: bool) -> DataLoader:
-        return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers)
+        return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers, self.bucket)
 
     def train_dataloader(self) -> DataLoader:
         assert self.train_set is not None, "setup() first"

@@ -64,6 +64,10 @@ class RobomimicDataset(Dataset):
     def __len__(self) -> int:
         return len(self.demos)
 
+    def lengths(self) -> list[int]:
+        with _open(self.path) as f:
+            return [int(f[f"data/{d}/actions"].shape[0]) for d in self.demos]
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         with _open(self.path) as f:
             g = f[f"data/{self.demos[i]}"]
@@ -88,6 +92,7 @@ class RobomimicDataModule(L.LightningDataModule):
         generate_task, generate_episodes, generate_images: scripted generation when ``path`` does not exist
             (``Lift`` or ``PickPlaceCan``).
         horizon: rollout step limit (None: Robomimic's for the task).
+        bucket: group demos of similar length into batches (less padding).
     """
 
     def __init__(
@@ -104,9 +109,11 @@ class RobomimicDataModule(L.LightningDataModule):
         generate_episodes: int = 200,
         generate_images: bool = False,
         horizon: int | None = None,
+        bucket: bool = True,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
+        self.bucket = bucket
         self.path, self.obs_keys = Path(path), list(obs_keys or LOWDIM_KEYS)
         self.train_filter, self.valid_filter = train_filter, valid_filter
         self.val_fraction, self.split_seed = val_fraction, split_seed
@@ -192,7 +199,7 @@ class RobomimicDataModule(L.LightningDataModule):
         self.val_set = RobomimicDataset(self.path, valid, self.obs_keys)
 
     def _loader(self, ds: RobomimicDataset, shuffle: bool) -> DataLoader:
-        return trajectory_loader(ds, self.batch_size, shuffle, self.split_seed, self.num_workers)
+        return trajectory_loader(ds, self.batch_size, shuffle, self.split_seed, self.num_workers, self.bucket)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, True)

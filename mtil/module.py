@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 from torchmetrics import MeanMetric, MeanSquaredError, MeanAbsoluteError
 
-from datamodules.batch import ACTION, LENGTH, OBS
+from datamodules.batch import ACTION, LENGTH, MASK, OBS
 from mtil.losses import ChunkPadding, chunk_targets, masked_chunk_loss
 from mtil.nn.backbone import BackboneConfig
 from mtil.nn.encoders import EncoderConfig
@@ -96,6 +96,8 @@ class MTILModule(L.LightningModule):
         bsz = batch[LENGTH].numel()
         self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=bsz)
         self.log("train/valid_pairs", count.float(), on_step=True, on_epoch=False, batch_size=bsz)
+        mask = batch[MASK]
+        self.log("train/padding_fraction", 1.0 - mask.sum() / mask.numel(), on_step=False, on_epoch=True, batch_size=bsz)
         return loss
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:

@@ -16,9 +16,8 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        xf = x.float()
-        xf = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
-        return (xf * self.weight.float()).to(x.dtype)
+        # one fused kernel (a handful of eager ops otherwise: it matters in the per-step control loop)
+        return F.rms_norm(x.float(), (x.size(-1),), self.weight.float(), self.eps).to(x.dtype)
 
 
 class GatedRMSNorm(nn.Module):
@@ -38,6 +37,6 @@ class GatedRMSNorm(nn.Module):
 
     def forward(self, y: Tensor, z: Tensor) -> Tensor:
         shape = y.shape
-        g = (y.float() * F.silu(z.float())).view(*shape[:-1], self.ngroups, -1)  # (..., groups, dim/groups)
-        g = g * torch.rsqrt(g.pow(2).mean(-1, keepdim=True) + self.eps)
-        return (g.view(shape) * self.weight.float()).to(y.dtype)
+        g = (y.float() * F.silu(z.float())).view(*shape[:-1], self.ngroups, shape[-1] // self.ngroups)
+        g = F.rms_norm(g, (g.size(-1),), eps=self.eps).view(shape)  # statistics per group
+        return (g * self.weight.float()).to(y.dtype)

@@ -123,7 +123,8 @@ def ssd_step(x: Tensor, a: Tensor, b: Tensor, c: Tensor, state: Tensor) -> tuple
     # heads viewed as (g, q) so the group projections broadcast instead of being copied per head
     s = state.view(bsz, g, q, headdim, n) * torch.exp(a.float()).view(bsz, g, q, 1, 1)
     s = s + x.float().view(bsz, g, q, headdim, 1) * b.float().view(bsz, g, 1, 1, n)
-    y = (s @ c.float().view(bsz, g, 1, n, 1)).view(bsz, nheads, headdim)  # (b, h, p)
+    # one (q*p, n) @ (n, 1) product per group; a broadcast over q would be ~100x slower on CPU (MKL batch path)
+    y = (s.view(bsz, g, q * headdim, n) @ c.float().view(bsz, g, n, 1)).view(bsz, nheads, headdim)  # (b, h, p)
     return y.to(x.dtype), s.view(bsz, nheads, headdim, n)
 
 
