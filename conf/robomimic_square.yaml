@@ -1,5 +1,5 @@
-# conf/robomimic_lift.yaml on NutAssemblySquare. There is no scripted Square policy yet: point the path at a
-# robomimic file (square/ph/low_dim_v15.hdf5 or square/mh/...).
+# conf/robomimic_lift.yaml on NutAssemblySquare. The scripted policy succeeds in about 65-70% of episodes (only
+# successes are kept); a downloaded robomimic file (square/ph/low_dim_v15.hdf5) works the same way.
 base: robomimic_lift.yaml
 trainer:
   logger:
@@ -12,4 +12,4 @@ data:
   class_path: datamodules.robomimic.RobomimicDataModule
   init_args:
     path: data/robomimic/square/low_dim.hdf5
-    generate_task: null
+    generate_task: NutAssemblySquare

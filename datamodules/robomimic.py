@@ -30,7 +30,7 @@ LOWDIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "obje
 # per-step shapes of what ``generate_robomimic`` writes, so a config can be built before its file exists
 GENERATED_SHAPES = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,), "robot0_joint_pos": (7,),
                     "agentview_image": (84, 84, 3), "robot0_eye_in_hand_image": (84, 84, 3)}
-OBJECT_DIM = {"Lift": 10, "PickPlaceCan": 14}
+OBJECT_DIM = {"Lift": 10, "PickPlaceCan": 14, "NutAssemblySquare": 14}
 
 
 def _open(path: Path) -> h5py.File:

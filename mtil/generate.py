@@ -25,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     act.add_argument("--no_env_state", action="store_true", help="leave out /observations/env_state")
     act.add_argument("--seed", type=int, default=0, help="seed of the first episode's object pose")
     rm = sub.add_parser("robomimic", help="robosuite tasks with scripted OSC policies, in the Robomimic HDF5 layout")
-    rm.add_argument("--task", choices=["Lift", "PickPlaceCan"], required=True)
+    rm.add_argument("--task", choices=["Lift", "PickPlaceCan", "NutAssemblySquare"], required=True)
     rm.add_argument("--episodes", type=int, default=200, help="successful demonstrations to write")
     rm.add_argument("--out", required=True, help="the HDF5 file (written atomically)")
     rm.add_argument("--images", action="store_true", help="also store agentview and eye-in-hand 84x84 images")
