@@ -104,7 +104,10 @@ class RolloutCallback(L.Callback):
         metrics.update({f"rollout/{k}": v for k, v in summary.items() if k.endswith("_success_rate") and k != "success_rate"})
         self._log_metrics(trainer, metrics)
         if frames and len(frames) > 1:
-            self._log_video(trainer, frames)
+            try:
+                self._log_video(trainer, frames)
+            except Exception as e:  # noqa: BLE001 - a video is a nicety; losing the run for it is not
+                rank_zero_warn(f"RolloutCallback: could not write or log the video ({type(e).__name__}: {e})")
         self.last = summary
         return summary
 

@@ -144,7 +144,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         video = None
         if frames and len(frames) > 1:
-            video = write_video(Path(tmp) / "episode_0.mp4", frames)
+            try:
+                video = write_video(Path(tmp) / "episode_0.mp4", frames)
+            except Exception as e:  # noqa: BLE001 - the numbers matter more than the video
+                print(f"warning: could not write the video ({type(e).__name__}: {e})")
         if not args.no_mlflow:
             summary["mlflow_run_id"] = log_to_mlflow(ckpt, summary, args, video)
     if args.output:

@@ -114,3 +114,17 @@ def test_crashing_env_in_callback_does_not_stop_training(workdir, monkeypatch):
     (run,) = client.search_runs([e.experiment_id for e in client.search_experiments()])
     assert run.info.status == "FINISHED"
     assert run.data.metrics["rollout/errors"] > 0 and "val/loss" in run.data.metrics
+
+
+def test_failing_video_does_not_fail_the_run(workdir, monkeypatch):
+    import callbacks.rollout as rollout_mod
+
+    def broken(*a, **k):
+        raise OSError(12, "Cannot allocate memory")
+
+    monkeypatch.setattr(rollout_mod, "write_video", broken)
+    with pytest.warns(UserWarning, match="could not write or log the video"):
+        cli_main(tiny_fit_args(epochs=1))
+    client = mlflow_client()
+    (run,) = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    assert run.info.status == "FINISHED" and "rollout/success_rate" in run.data.metrics
