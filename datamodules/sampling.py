@@ -18,8 +18,21 @@ from torch.utils.data import Sampler
 
 
 class TrajectoryBatchSampler(Sampler[list[int]]):
-    def __init__(self, num_items: int, batch_size: int, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
+    """
+    Args:
+        sampler: the number of trajectories, or a sampler whose order is used as is (Lightning re-creates batch
+            samplers around a SequentialSampler for prediction, passing it under this name).
+        batch_size, drop_last: as in ``torch.utils.data.BatchSampler``.
+        shuffle, seed: per-epoch permutation from (seed, epoch).
+        lengths, bucket_pool: length bucketing (see the module docstring); None disables it.
+    """
+
+    def __init__(self, sampler: int | Sampler, batch_size: int, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
                  lengths: Sequence[int] | None = None, bucket_pool: int = 16) -> None:
+        self.fixed_order = None if isinstance(sampler, int) else list(sampler)
+        num_items = len(self.fixed_order) if self.fixed_order is not None else sampler
+        if self.fixed_order is not None:
+            shuffle, lengths = False, None
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if lengths is not None and len(lengths) != num_items:
@@ -38,7 +51,10 @@ class TrajectoryBatchSampler(Sampler[list[int]]):
 
     def __iter__(self) -> Iterator[list[int]]:
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        order = torch.randperm(self.num_items, generator=g).tolist() if self.shuffle else list(range(self.num_items))
+        if self.fixed_order is not None:
+            order = list(self.fixed_order)
+        else:
+            order = torch.randperm(self.num_items, generator=g).tolist() if self.shuffle else list(range(self.num_items))
         if self.lengths is None:
             yield from self._batches(order)
             return
