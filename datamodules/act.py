@@ -7,7 +7,9 @@ disabled, ``/observations/env_state``.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from functools import partial
@@ -15,6 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import h5py
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -110,6 +113,9 @@ class ACTDataModule(EpisodeDataModule):
         num_episodes, generate, gen_height, gen_width, gen_seed, compression: scripted generation.
         gen_cameras: cameras rendered when generating (default: ``cameras`` in images mode, none in lowdim mode,
             which makes generation ~10x faster).
+        cache_features: with a frozen image encoder (``model.encoder.frozen: true``), compute its backbone
+            features once per episode (``<data_dir>/feature_cache/``, keyed by a hash of the weights) and train on
+            them instead of frames; rollouts still feed frames through the same backbone.
     """
 
     def __init__(
@@ -127,6 +133,7 @@ class ACTDataModule(EpisodeDataModule):
         gen_seed: int = 0,
         compression: str | None = None,
         gen_cameras: list[str] | None = None,
+        cache_features: bool = False,
         batch_size: int = 8,
         val_fraction: float = 0.1,
         split_seed: int = 0,
@@ -145,6 +152,9 @@ class ACTDataModule(EpisodeDataModule):
         self.num_episodes, self.generate, self.gen_seed, self.compression = num_episodes, generate, gen_seed, compression
         self.gen_height, self.gen_width = gen_height, gen_width
         self.gen_cameras = list(gen_cameras) if gen_cameras is not None else (cams if obs_mode == "images" else [])
+        if cache_features and augment:
+            raise ValueError("cache_features and augment exclude each other (cached features cannot be shifted)")
+        self.cache_features = cache_features
 
     def raw_spec(self) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]], int]:
         if self.data_dir.is_dir() and list_episodes(self.data_dir):
@@ -170,6 +180,34 @@ class ACTDataModule(EpisodeDataModule):
         super().setup(stage)
         if self.augment and self.cameras and not isinstance(self.train_set, AugmentedDataset):
             self.train_set = AugmentedDataset(self.train_set, RandomShift())
+
+    def attach_feature_cache(self, encoder: Any, device: torch.device | str = "cpu") -> None:
+        """Compute the missing cached features of every camera with ``encoder`` (the policy's own frozen
+        ``ObservationEncoder``) and make the datasets serve them instead of frames."""
+        assert self.train_set is not None and self.val_set is not None, "setup() first"
+        for cam in self.cameras:
+            enc = encoder.images[cam]
+            if not enc.cfg.frozen:
+                raise ValueError(f"data.cache_features needs a frozen image encoder (model.encoder.frozen: true) for camera {cam!r}")
+            digest = hashlib.sha1()
+            for t in enc.backbone.state_dict().values():
+                digest.update(t.detach().cpu().contiguous().numpy().tobytes())
+            h, w = self.obs_spec[cam][1:]
+            d = self.data_dir / "feature_cache" / f"{cam}_{enc.cfg.image_backbone}_{h}x{w}_{digest.hexdigest()[:12]}"
+            d.mkdir(parents=True, exist_ok=True)
+            datasets = [self.train_set, self.val_set]
+            todo = [(ds, i) for ds in datasets for i, p in enumerate(ds.files) if not (d / f"{p.stem}.npy").exists()]
+            if todo:
+                home = next(enc.parameters()).device
+                enc.to(device)
+                for ds, i in tqdm(todo, desc=f"caching {cam} features", unit="episode"):
+                    feats = enc.backbone_features(ds.frames(i, cam).to(device)).cpu().numpy().astype(np.float16)
+                    tmp = d / f".{ds.files[i].stem}.tmp{os.getpid()}.npy"
+                    np.save(tmp, feats)
+                    os.replace(tmp, d / f"{ds.files[i].stem}.npy")
+                enc.to(home)
+            for ds in datasets:
+                ds.feature_dirs[cam] = d
 
     def env_factory(self) -> Callable[..., Any]:
         from mtil.envs.aloha import AlohaEnv

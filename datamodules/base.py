@@ -28,6 +28,7 @@ class EpisodeDataset(Dataset):
     def __init__(self, files: list[Path], lowdim_keys: list[str], cameras: list[str], action_dim: int, image_size: tuple[int, int] | None = None) -> None:
         self.files, self.lowdim_keys, self.cameras = files, lowdim_keys, cameras
         self.action_dim, self.image_size = action_dim, image_size
+        self.feature_dirs: dict[str, Path] = {}  # camera -> cached frozen-backbone features (episode_i.npy)
 
     def __len__(self) -> int:
         return len(self.files)
@@ -42,15 +43,25 @@ class EpisodeDataset(Dataset):
                 out.append(int(f["action"].shape[0]))
         return out
 
+    def frames(self, i: int, cam: str) -> torch.Tensor:
+        """(T, 3, H, W) uint8 frames of one camera of episode i, resized as configured."""
+        return self._frames(read_episode(self.files[i], [], [cam], self.action_dim)["images"][cam])
+
+    def _frames(self, frames: np.ndarray) -> torch.Tensor:
+        img = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (T, 3, H, W)
+        if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
+            img = F.interpolate(img.float(), size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
+            img = img.round().clamp(0, 255).to(torch.uint8)
+        return img
+
     def __getitem__(self, i: int) -> dict[str, Any]:
-        ep = read_episode(self.files[i], self.lowdim_keys, self.cameras, self.action_dim)
+        live = [c for c in self.cameras if c not in self.feature_dirs]
+        ep = read_episode(self.files[i], self.lowdim_keys, live, self.action_dim)
         obs: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in ep["lowdim"].items()}
+        for cam, d in self.feature_dirs.items():
+            obs[cam] = torch.from_numpy(np.load(d / f"{self.files[i].stem}.npy").astype(np.float32))  # (T, F)
         for cam, frames in ep["images"].items():
-            img = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (T, 3, H, W)
-            if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
-                img = F.interpolate(img.float(), size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
-                img = img.round().clamp(0, 255).to(torch.uint8)
-            obs[cam] = img
+            obs[cam] = self._frames(frames)
         return {OBS: obs, ACTION: torch.from_numpy(ep["action"]), INDEX: i}
 
 

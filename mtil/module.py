@@ -73,6 +73,8 @@ class MTILModule(L.LightningModule):
         stats = getattr(dm, "stats", None)
         if not bool(self.policy.normalizer.initialized) and stats is not None:
             self.policy.normalizer.set_stats(stats)
+        if getattr(dm, "cache_features", False):  # frozen camera features computed once by this policy's encoder
+            dm.attach_feature_cache(self.policy.encoder, device=self.trainer.strategy.root_device)
 
     # ------------------------------------------------------------------------------------------------- loss
     def model_step(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

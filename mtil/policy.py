@@ -68,6 +68,11 @@ class MTILPolicy(nn.Module):
         lead = None
         for k, spec in self.obs_spec.items():
             shape = tuple(obs[k].shape)
+            if k in self.encoder.images and self.encoder.images[k].cfg.frozen and lead_dims == 2:
+                feats = (self.encoder.images[k].feature_dim,)  # cached features of a frozen camera encoder
+                if shape[lead_dims:] == feats and (lead is None or shape[:lead_dims] == lead):
+                    lead = shape[:lead_dims]
+                    continue
             if len(shape) != lead_dims + len(spec) or shape[lead_dims:] != spec or (lead is not None and shape[:lead_dims] != lead):
                 dims = "(B, L, " if lead_dims == 2 else "(B, "
                 raise ValueError(

@@ -92,3 +92,29 @@ def test_bad_input_names_file_and_key(tmp_path):
     dm = EpisodeDataModule(str(trunc), lowdim_keys=["qpos"], val_fraction=0)
     with pytest.raises(OSError, match=r"episode_1.hdf5: .*truncated"):
         dm.setup()
+
+
+def test_cached_frozen_features_match_live_frames(tmp_path):
+    from mtil.module import MTILModule
+    from mtil.nn import BackboneConfig, EncoderConfig
+
+    for i in range(3):
+        write_act_file(tmp_path / f"episode_{i}.hdf5", T=12)
+    dm = ACTDataModule(str(tmp_path), cameras=["top"], generate=False, num_episodes=3, batch_size=3, val_fraction=0,
+                       cache_features=True)
+    dm.setup()
+    m = MTILModule(dm.obs_spec, dm.action_dim, chunk_size=4, backbone=BackboneConfig(d_model=16, n_layers=1, d_state=8, headdim=8),
+                   encoder=EncoderConfig(frozen=True, image_features=8, lowdim_hidden=16)).eval()
+    m.policy.normalizer.set_stats(dm.stats)
+    live = next(iter(dm.train_dataloader()))
+    dm.attach_feature_cache(m.policy.encoder)
+    cached = next(iter(dm.train_dataloader()))
+    assert cached[OBS]["top"].shape == (3, 12, m.policy.encoder.images["top"].feature_dim)
+    assert len(list((tmp_path / "feature_cache").glob("*/episode_*.npy"))) == 3
+    with torch.no_grad():
+        a, _ = m.policy(live[OBS])
+        b, _ = m.policy(cached[OBS])
+    assert (a - b).abs().max() < 5e-3  # fp16 storage of the features
+    with pytest.raises(ValueError, match="frozen"):
+        m2 = MTILModule(dm.obs_spec, dm.action_dim, chunk_size=4, backbone=BackboneConfig(d_model=16, n_layers=1, d_state=8, headdim=8))
+        dm.attach_feature_cache(m2.policy.encoder)

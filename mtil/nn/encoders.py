@@ -119,13 +119,29 @@ class ImageEncoder(nn.Module):
             self.backbone.eval()  # frozen batch-norm statistics stay fixed
         return self
 
+    @property
+    def feature_dim(self) -> int:
+        return self.proj.in_features
+
     def _features(self, frames: Tensor) -> Tensor:
         x = frames.float()
         if frames.dtype == torch.uint8:
             x = x / 255.0
         return self.backbone((x - self.mean) / self.std)
 
-    def forward(self, images: Tensor) -> Tensor:
+    @torch.no_grad()
+    def backbone_features(self, frames: Tensor) -> Tensor:
+        """(N, 3, H, W) frames -> (N, feature_dim) backbone features, in chunks (for caching frozen features)."""
+        was = self.backbone.training
+        self.backbone.eval()
+        out = torch.cat([self._features(c) for c in frames.split(self.cfg.frame_chunk)]) if len(frames) else frames.new_zeros(0, self.feature_dim)
+        self.backbone.train(was)
+        return out.float()
+
+    def forward(self, images: Tensor, cached: bool = False) -> Tensor:
+        """Frames (..., 3, H, W), or with ``cached`` the frozen backbone's features (..., feature_dim)."""
+        if cached:
+            return self.proj(images.float())
         lead = images.shape[:-3]
         frames = images.reshape(-1, *images.shape[-3:])  # (N, 3, H, W)
         outs = []
@@ -178,5 +194,7 @@ class ObservationEncoder(nn.Module):
         parts = []
         if self.lowdim is not None:
             parts.append(self.lowdim(torch.cat([obs[k].float() for k in self.lowdim_keys], dim=-1)))
-        parts.extend(self.images[k](obs[k]) for k in self.image_keys)
+        for k in self.image_keys:  # a frozen camera may come as cached backbone features (..., F)
+            cached = obs[k].ndim == 3 and obs[k].shape[-1] == self.images[k].feature_dim and self.images[k].cfg.frozen
+            parts.append(self.images[k](obs[k], cached=cached))
         return self.fuse(torch.cat(parts, dim=-1))
