@@ -38,13 +38,16 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--kernel", default="torch", choices=["auto", "torch", "mamba_ssm"])
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--bf16", action="store_true", help="run under torch.autocast(bfloat16), as --trainer.precision bf16-mixed")
     args = p.parse_args()
+    if args.bf16:
+        torch.autocast(args.device, dtype=torch.bfloat16).__enter__()
     torch.manual_seed(0)
     cfg = BackboneConfig(d_model=256, n_layers=4, kernel=args.kernel)
     model = MambaBackbone(cfg).to(args.device)
     n_params = sum(p.numel() for p in model.parameters())
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"device {args.device}, kernel {args.kernel}; 4-layer Mamba-2 d_model=256 ({n_params / 1e6:.2f} M params), batch {args.batch}\n")
+          f"device {args.device}, kernel {args.kernel}{', bf16 autocast' if args.bf16 else ', fp32'}; 4-layer Mamba-2 d_model=256 ({n_params / 1e6:.2f} M params), batch {args.batch}\n")
     print("| L | parallel fwd+bwd (s) | step loop fwd+bwd (s) | speed-up |")
     print("|---:|---:|---:|---:|")
     for L in args.lengths:

@@ -37,7 +37,12 @@ def main() -> None:
     p.add_argument("--workdir", default="bench_memory")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
     p.add_argument("--configs", nargs="+", default=list(CONFIGS))
+    p.add_argument("--table_from", help="print the table from a runs.jsonl written by an earlier (maybe cut) run")
     args = p.parse_args()
+    if args.table_from:
+        rows = [json.loads(line) for line in Path(args.table_from).read_text().splitlines() if line.strip()]
+        table({}, rows, args)
+        return
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     os.chdir(work)
@@ -74,20 +79,32 @@ def main() -> None:
                                         "stage_success": summary["stage_success"], "train_s": train_s}) + "\n")
                 print(f"[{tag}] success {summary['success_rate']:.2f}, trained in {train_s:.0f} s", flush=True)
 
+    table(results, [], args)
+
+
+def table(results: dict, rows: list[dict], args: argparse.Namespace) -> None:
     import torch
 
+    for r in rows:
+        results.setdefault((r["variant"], r["config"]), []).append((r["success"], r["train_s"]))
+    variants = [v for v in VARIANTS if any(k[0] == v for k in results)]
+    configs = [c for c in CONFIGS if any(k[1] == c for k in results)]
+    n_seeds = max(len(v) for v in results.values())
     print(f"\n# memory ablation: {platform.machine()} ({os.cpu_count()} CPUs), torch {torch.__version__}; "
-          f"{len(args.seeds)} seeds, {args.episodes} evaluation episodes each; best checkpoint by val/loss\n")
-    print("| config | " + " | ".join(f"{v}: success" for v in args.variants) + " | train time / run |")
-    print("|---|" + "---:|" * (len(args.variants) + 1))
-    for name in args.configs:
+          f"up to {n_seeds} seeds, {args.episodes} evaluation episodes each; best checkpoint by val/loss\n")
+    print("| config | " + " | ".join(f"{v}: success" for v in variants) + " | train time / run |")
+    print("|---|" + "---:|" * (len(variants) + 1))
+    for name in configs:
         cells, times = [], []
-        for variant in args.variants:
+        for variant in variants:
             runs = results.get((variant, name), [])
             rates = [r for r, _ in runs]
             times += [t for _, t in runs]
+            if not rates:
+                cells.append("not run")
+                continue
             sd = statistics.stdev(rates) if len(rates) > 1 else 0.0
-            cells.append(f"{100 * statistics.mean(rates):.1f}% ± {100 * sd:.1f}")
+            cells.append(f"{100 * statistics.mean(rates):.1f}% ± {100 * sd:.1f} (n={len(rates)})")
         print(f"| {name} | " + " | ".join(cells) + f" | {statistics.mean(times):.0f} s |")
 
 
