@@ -71,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: argparse.Namespace, video: Path | None) -> str | None:
+    """A child run of the training run (or a run in ``mtil_evaluate``) holding the summary."""
     import mlflow
 
     from callbacks.checkpointing import CKPT_RUN_KEY
@@ -91,7 +92,7 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: argparse.
     run = client.create_run(exp_id, run_name=f"evaluate-{Path(args.ckpt_path).stem}", tags=tags)
     rid = run.info.run_id
     for k, v in {"episodes": args.episodes, "seed": args.seed, "aggregation": args.aggregation, "m": args.m,
-                 "query_every": args.query_every, "overrides": json.dumps(parse_sets(args.set))}.items():
+                 "query_every": args.query_every, "overrides": json.dumps(summary["overrides"])}.items():
         client.log_param(rid, k, str(v))
     client.log_metric(rid, "eval/success_rate", summary["success_rate"])
     client.log_metric(rid, "eval/success_ci95_low", summary["success_ci95"][0])
@@ -122,7 +123,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     path = resolve_ckpt_path(args.ckpt_path, args.checkpoint_root)
     args.ckpt_path = str(path)
     ckpt = load_checkpoint(path)
-    dm = data_module_from_checkpoint(ckpt, str(path), parse_sets(args.set))
+    overrides = parse_sets(args.set)
+    dm = data_module_from_checkpoint(ckpt, str(path), overrides)
     factory = dm.env_factory()
     if factory is None:
         raise SystemExit(f"error: {type(dm).__name__} (from {path}) has no simulator to evaluate in")
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     summary = summarize(results)
     summary.update({"checkpoint": str(path), "seconds": time.monotonic() - t0, "seed": args.seed,
-                    "aggregation": vars(agg), "data_module": type(dm).__name__, "overrides": parse_sets(args.set)})
+                    "aggregation": vars(agg), "data_module": type(dm).__name__, "overrides": overrides})
     lo, hi = summary["success_ci95"]
     extra = "".join(f"{k}: {v:.1%}; " for k, v in summary.items() if k.endswith("_success_rate") and k != "success_rate")
     print(f"{path}: success {summary['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}) over {summary['episodes']} episodes; {extra}"

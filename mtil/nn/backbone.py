@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtil.nn.mamba2 import Kernel, Mamba2, Mamba2State
+from mtil.nn.mamba2 import Kernel, Mamba2, Mamba2State, check_input
 from mtil.nn.norm import RMSNorm
 
 
@@ -73,12 +73,7 @@ class SequenceBackbone(nn.Module):
         raise NotImplementedError
 
     def _check_input(self, x: Tensor, rank: int, what: str) -> None:
-        if x.ndim != rank or x.size(-1) != self.d_model:
-            expected = "(B, L, d_model)" if rank == 3 else "(B, d_model)"
-            raise ValueError(
-                f"{type(self).__name__}.{what}: expected x of shape {expected} with d_model={self.d_model}, "
-                f"got {tuple(x.shape)}"
-            )
+        check_input(x, rank, self.d_model, f"{type(self).__name__}.{what}")
 
 
 class MLP(nn.Module):

@@ -29,6 +29,13 @@ except ImportError:  # pragma: no cover - depends on the environment
 Kernel = Literal["auto", "torch", "mamba_ssm"]
 
 
+def check_input(x: Tensor, rank: int, d_model: int, where: str) -> None:
+    """Raise a ValueError naming the expected and actual shapes unless x is (B, L, d_model) / (B, d_model)."""
+    if x.ndim != rank or x.size(-1) != d_model:
+        expected = "(B, L, d_model)" if rank == 3 else "(B, d_model)"
+        raise ValueError(f"{where}: expected x of shape {expected} with d_model={d_model}, got {tuple(x.shape)}")
+
+
 class Mamba2State(NamedTuple):
     """Recurrent state of one layer: the conv window and the SSM state."""
 
@@ -106,9 +113,7 @@ class Mamba2(nn.Module):
             )
 
     def _check_input(self, x: Tensor, rank: int, what: str) -> None:
-        if x.ndim != rank or x.size(-1) != self.d_model:
-            expected = "(B, L, d_model)" if rank == 3 else "(B, d_model)"
-            raise ValueError(f"Mamba2.{what}: expected x of shape {expected} with d_model={self.d_model}, got {tuple(x.shape)}")
+        check_input(x, rank, self.d_model, f"Mamba2.{what}")
 
     def _use_fused(self, x: Tensor) -> bool:
         return self.kernel != "torch" and HAS_MAMBA_SSM and x.is_cuda
