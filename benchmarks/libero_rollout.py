@@ -13,18 +13,21 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from datamodules.libero import LiberoDataModule, write_libero_file
-from mtil.evaluate import episode_seeds
+from datamodules.libero import LiberoDataModule
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from libero_files import write_libero_file  # noqa: E402 - the tests' small LIBERO-layout files
 from mtil.module import MTILModule
 from mtil.nn.backbone import BackboneConfig
 from mtil.nn.encoders import EncoderConfig
-from mtil.rollout import run_episodes, summarize
+from mtil.rollout import episode_seeds, run_episodes, summarize
 
 
 def main() -> None:

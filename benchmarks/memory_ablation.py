@@ -48,7 +48,7 @@ def main() -> None:
     os.chdir(work)
     sys.path.insert(0, str(REPO))
     from mtil.cli import cli_main
-    from mtil.evaluate import main as evaluate
+    from mtil.verbs.evaluate import main as evaluate
 
     results: dict[tuple[str, str], list[tuple[float, float]]] = {}
     log = work / "runs.jsonl"

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import platform
 
-from datamodules.batch import MASK
+from mtil.batch import MASK
 from mtil.cli import cli_main
 
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import torch
 
-from datamodules.batch import ACTION, LENGTH, OBS
+from mtil.batch import ACTION, LENGTH, OBS
 from datamodules.shards import ShardDataModule
 from mtil.cli import cli_main
-from mtil.export import main as export
+from mtil.verbs.export_shards import main as export
 
 
 def epoch(loader) -> tuple[int, int]:

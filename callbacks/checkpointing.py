@@ -13,14 +13,9 @@ from typing import Any
 
 import lightning as L
 from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
 
-CKPT_RUN_KEY = "mtil_mlflow"
-
-
-def mlflow_logger(trainer: L.Trainer) -> MLFlowLogger | None:
-    return next((lg for lg in trainer.loggers if isinstance(lg, MLFlowLogger)), None)
+from mtil.tracking import CKPT_RUN_KEY, mlflow_logger
 
 
 class RunCheckpoint(ModelCheckpoint):

@@ -14,8 +14,8 @@ from typing import Any
 import lightning as L
 import torch
 
-from callbacks.checkpointing import mlflow_logger
-from datamodules.batch import INDEX
+from mtil.tracking import mlflow_logger
+from mtil.batch import INDEX
 
 
 class TrajectoryAudit(L.Callback):

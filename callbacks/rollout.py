@@ -18,9 +18,8 @@ from typing import Any
 import lightning as L
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
-from callbacks.checkpointing import mlflow_logger
-from mtil.evaluate import episode_seeds
-from mtil.rollout import AggregationConfig, run_episodes_parallel, summarize
+from mtil.tracking import mlflow_logger
+from mtil.rollout import AggregationConfig, episode_seeds, run_episodes_parallel, summarize
 from mtil.video import write_video
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import lightning as L
 from lightning.pytorch.cli import SaveConfigCallback
 
-from callbacks.checkpointing import mlflow_logger
+from mtil.tracking import mlflow_logger
 
 PACKAGES = ("mtil", "torch", "lightning", "torchmetrics", "mlflow", "timm", "numpy", "h5py", "gymnasium", "mujoco", "robosuite", "mamba-ssm")
 MAX_PARAM_LEN = 500

@@ -11,7 +11,7 @@ from typing import Any
 
 from lightning.pytorch.callbacks import ThroughputMonitor
 
-from datamodules.batch import LENGTH, MASK
+from mtil.batch import LENGTH, MASK
 
 
 def trajectories(batch: Any) -> int:

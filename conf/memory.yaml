@@ -32,7 +32,7 @@ model:
     n_layers: 2
     d_state: 16
     headdim: 16
-    chunk_size: 32
+    block_len: 32  # SSD block length (the scan's chunk; not the action chunk K above)
   encoder:
     lowdim_hidden: 64
   lr: 0.002

@@ -8,71 +8,17 @@ disabled, ``/observations/env_state``.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from functools import partial
-from pathlib import Path
 from typing import Any, Literal
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from datamodules.base import EpisodeDataModule, EpisodeDataset
-from datamodules.episodes import episode_path, list_episodes, write_episode
-
-
-def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Sequence[str] = ("top",), height: int = 480,
-                          width: int = 640, compression: str | None = None, env_state: bool = True, seed: int = 0,
-                          max_attempts: int | None = None) -> dict[str, Any]:
-    """Write ``episodes`` successful scripted episodes to ``out``, continuing after those already there.
-
-    Failed replays are not written (ACT's criterion: max reward 4). Returns counts, success rate and timing.
-    """
-    from mtil.envs.aloha import AlohaEnv
-    from mtil.envs.aloha_scripted import generate_demonstration
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    existing = list_episodes(out)
-    next_seed = seed
-    for p in existing:
-        with h5py.File(p, "r") as f:
-            info = json.loads(f.attrs.get("mtil_info", "{}"))
-        next_seed = max(next_seed, int(info.get("seed", -1)) + 1)
-    todo = episodes - len(existing)
-    stats = {"task": task, "written": 0, "attempts": 0, "already_there": len(existing), "seconds": 0.0, "final_success": 0}
-    if todo <= 0:
-        return stats
-    ee_env = AlohaEnv(task, mode="ee")
-    joint_env = AlohaEnv(task, cameras=cameras, height=height, width=width)
-    max_attempts = max_attempts or 3 * todo + 10
-    t0 = time.perf_counter()
-    bar = tqdm(total=todo, desc=f"act/{task}", unit="episode")
-    index = len(existing)
-    while stats["written"] < todo and stats["attempts"] < max_attempts:
-        demo = generate_demonstration(task, next_seed, tuple(cameras), height, width, ee_env, joint_env)
-        stats["attempts"] += 1
-        if demo.success:
-            lowdim = {"qpos": demo.qpos, "qvel": demo.qvel}
-            if env_state:
-                lowdim["env_state"] = demo.env_state
-            write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
-                          info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward})
-            stats["final_success"] += int(demo.final_reward >= 4)
-            stats["written"] += 1
-            index += 1
-            bar.update(1)
-        bar.set_postfix(success=f"{stats['written'] / stats['attempts']:.0%}")
-        next_seed += 1
-    bar.close()
-    stats["seconds"] = time.perf_counter() - t0
-    stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)
-    stats["seconds_per_attempt"] = stats["seconds"] / max(stats["attempts"], 1)
-    return stats
+from datamodules.episodes import EpisodeDataModule, EpisodeDataset, list_episodes
+from datamodules.generate import generate_act_episodes
 
 
 class RandomShift:
@@ -153,26 +99,34 @@ class ACTDataModule(EpisodeDataModule):
                          bucket=bucket)
         self.save_hyperparameters()
         self.task, self.obs_mode, self.augment = task, obs_mode, augment
-        self.num_episodes, self.generate, self.gen_seed, self.compression = num_episodes, generate, gen_seed, compression
+        self.num_episodes, self.allow_generate, self.gen_seed, self.compression = num_episodes, generate, gen_seed, compression
         self.gen_height, self.gen_width = gen_height, gen_width
         self.gen_cameras = list(gen_cameras) if gen_cameras is not None else (cams if obs_mode == "images" else [])
         if cache_features and augment:
             raise ValueError("cache_features and augment exclude each other (cached features cannot be shifted)")
         self.cache_features = cache_features
 
-    def raw_spec(self) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]], int]:
+    @property
+    def cached_features(self) -> list[str]:
+        return list(self.camera_args) if self.cache_features else []
+
+    def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         if self.data_dir.is_dir() and list_episodes(self.data_dir):
             return self.file_spec()
         from mtil.envs.aloha import ENV_STATE_DIM
 
         lowdim = {"qpos": (14,), "qvel": (14,), "env_state": (ENV_STATE_DIM[self.task],)}
-        return lowdim, {c: (self.gen_height, self.gen_width, 3) for c in self.gen_cameras}, 14
+        return {**lowdim, **{c: (self.gen_height, self.gen_width, 3) for c in self.gen_cameras}}, 14
 
-    def prepare_data(self) -> None:
-        have = len(list_episodes(self.data_dir)) if self.data_dir.is_dir() else 0
-        if have >= self.num_episodes:
-            return
-        if not self.generate:
+    def _have(self) -> int:
+        return len(list_episodes(self.data_dir)) if self.data_dir.is_dir() else 0
+
+    def data_ready(self) -> bool:
+        return self._have() >= self.num_episodes
+
+    def generate(self) -> None:
+        have = self._have()
+        if not self.allow_generate:
             raise FileNotFoundError(f"{self.data_dir}: {have} episodes, expected {self.num_episodes} (generate=false)")
         print(f"{self.data_dir} holds {have} of {self.num_episodes} episodes: generating the rest with the scripted "
               f"{self.task} policy ...")
@@ -180,16 +134,15 @@ class ACTDataModule(EpisodeDataModule):
                                       self.gen_width, self.compression, seed=self.gen_seed)
         print(f"generated {stats['written']} episodes in {stats['seconds']:.0f} s ({stats['success_rate']:.0%} of replays succeeded)")
 
-    def setup(self, stage: str | None = None) -> None:
-        super().setup(stage)
-        if self.augment and self.cameras and not isinstance(self.train_set, AugmentedDataset):
-            self.train_set = AugmentedDataset(self.train_set, RandomShift())
+    def make_dataset(self, ids: list, train: bool) -> EpisodeDataset:
+        base = super().make_dataset(ids, train)
+        return AugmentedDataset(base, RandomShift()) if train and self.augment and self.camera_args else base
 
     def attach_feature_cache(self, encoder: Any, device: torch.device | str = "cpu") -> None:
         """Compute the missing cached features of every camera with ``encoder`` (the policy's own frozen
         ``ObservationEncoder``) and make the datasets serve them instead of frames."""
         assert self.train_set is not None and self.val_set is not None, "setup() first"
-        for cam in self.cameras:
+        for cam in self.camera_args:
             enc = encoder.images[cam]
             if not enc.cfg.frozen:
                 raise ValueError(f"data.cache_features needs a frozen image encoder (model.encoder.frozen: true) for camera {cam!r}")
@@ -217,5 +170,5 @@ class ACTDataModule(EpisodeDataModule):
         from mtil.envs.aloha import AlohaEnv
 
         spec = self.obs_spec
-        h, w = spec[self.cameras[0]][1:] if self.cameras else (self.gen_height, self.gen_width)
-        return partial(AlohaEnv, self.task, cameras=tuple(self.cameras), height=int(h), width=int(w))
+        h, w = spec[self.camera_args[0]][1:] if self.camera_args else (self.gen_height, self.gen_width)
+        return partial(AlohaEnv, self.task, cameras=tuple(self.camera_args), height=int(h), width=int(w))

@@ -1,73 +1,60 @@
-"""``EpisodeDataModule``: whole trajectories read lazily from episode files into the common padded batches.
+"""``TrajectoryDataModule``: whole trajectories of any format into the common padded batches (``mtil.batch``).
 
-Data flows files -> ``EpisodeDataset`` (one file per item, opened on demand, so image datasets never have to fit
-in memory) -> ``pad_trajectories`` -> the module. The validation split is by episode with a seeded permutation;
-normalisation statistics come from the training split only and end up in the policy (and its checkpoints).
+The base owns what every format shares: the train/validation split (the data's own filter keys when it has
+them, else a seeded split by trajectory), the normalisation statistics (training split only; they end up in
+the policy and its checkpoints), the loaders, ``obs_spec`` (one rule for what is a camera), task selection and
+the generation hook. A format adds a reader (``datamodules.episodes``, ``datamodules.demos``,
+``datamodules.shards``) and a subclass that answers four questions:
+
+    stored_shapes()      {key: per-step shape as stored}, action dim  (cameras stored (H, W, 3))
+    trajectory_ids()     every trajectory of the selected task(s), in a fixed order
+    filter_split()       (train ids, val ids) from filter keys in the data, or None
+    make_dataset(ids)    a Dataset of those trajectories (items as ``mtil.batch`` describes)
+
+Data that a scripted expert can make is made in ``generate()``, which ``prepare_data`` calls when
+``data_ready()`` says the data is missing; ``setup`` never generates (missing data is an error there, naming
+the path).
 """
 
 from __future__ import annotations
 
 import importlib
-from pathlib import Path
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
-from datamodules.batch import ACTION, INDEX, OBS, pad_trajectories
-from datamodules.episodes import episode_keys, list_episodes, read_episode
+from mtil.batch import pad_trajectories
 from datamodules.sampling import TrajectoryBatchSampler
 
+Stats = dict[str, dict[str, torch.Tensor]]
 
-class EpisodeDataset(Dataset):
-    """Item i: {OBS: {key: (T, D) float32, camera: (T, 3, H, W) uint8}, ACTION: (T, A), INDEX: i}."""
 
-    def __init__(self, files: list[Path], lowdim_keys: list[str], cameras: list[str], action_dim: int, image_size: tuple[int, int] | None = None) -> None:
-        self.files, self.lowdim_keys, self.cameras = files, lowdim_keys, cameras
-        self.action_dim, self.image_size = action_dim, image_size
-        self.feature_dirs: dict[str, Path] = {}  # camera -> cached frozen-backbone features (episode_i.npy)
+def is_camera(shape: Sequence[int]) -> bool:
+    """The one rule for "is this key a camera": a stored per-step shape (H, W, 3)."""
+    return len(shape) == 3 and int(shape[-1]) == 3
 
-    def __len__(self) -> int:
-        return len(self.files)
 
-    def lengths(self) -> list[int]:
-        """Steps of every episode, from the file metadata only (no arrays read)."""
-        import h5py
+def policy_shape(stored: Sequence[int], image_size: Sequence[int] | None = None) -> list[int]:
+    """Per-step shape the policy receives: (D,) vectors as stored, cameras (3, H, W), resized to ``image_size``."""
+    if is_camera(stored):
+        h, w = image_size or stored[:2]
+        return [3, int(h), int(w)]
+    return [int(d) for d in stored]
 
-        out = []
-        for p in self.files:
-            with h5py.File(p, "r") as f:
-                out.append(int(f["action"].shape[0]))
-        return out
 
-    def frames(self, i: int, cam: str) -> torch.Tensor:
-        """(T, 3, H, W) uint8 frames of one camera of episode i, resized as configured."""
-        return self._frames(read_episode(self.files[i], [], [cam], self.action_dim)["images"][cam])
-
-    def _frames(self, frames: np.ndarray) -> torch.Tensor:
-        img = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (T, 3, H, W)
-        if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
-            img = F.interpolate(img.float(), size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
-            img = img.round().clamp(0, 255).to(torch.uint8)
-        return img
-
-    def describe(self, i: int) -> str:
-        """Where item i comes from (recorded with exported shards)."""
-        return str(self.files[i])
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        live = [c for c in self.cameras if c not in self.feature_dirs]
-        ep = read_episode(self.files[i], self.lowdim_keys, live, self.action_dim)
-        obs: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in ep["lowdim"].items()}
-        for cam, d in self.feature_dirs.items():
-            obs[cam] = torch.from_numpy(np.load(d / f"{self.files[i].stem}.npy").astype(np.float32))  # (T, F)
-        for cam, frames in ep["images"].items():
-            obs[cam] = self._frames(frames)
-        return {OBS: obs, ACTION: torch.from_numpy(ep["action"]), INDEX: i}
+def split_ids(ids: Sequence[Any], val_fraction: float, seed: int) -> tuple[list[Any], list[Any]]:
+    """A seeded split by trajectory: ``round(n * val_fraction)`` held out, at least one when the fraction is
+    positive and there are two or more, never all of them; both parts keep the order of ``ids``."""
+    n = len(ids)
+    n_val = int(round(n * val_fraction))
+    if val_fraction > 0 and n > 1:
+        n_val = min(max(n_val, 1), n - 1)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed)).tolist()
+    return [ids[i] for i in sorted(perm[n_val:])], [ids[i] for i in sorted(perm[:n_val])]
 
 
 def instantiate(spec: Mapping[str, Any], where: str = "") -> Any:
@@ -82,7 +69,7 @@ def instantiate(spec: Mapping[str, Any], where: str = "") -> Any:
     return cls(**dict(spec.get("init_args") or {}))
 
 
-def stats_from_arrays(episodes: Iterable[Mapping[str, np.ndarray]]) -> dict[str, dict[str, torch.Tensor]]:
+def stats_from_arrays(episodes: Iterable[Mapping[str, np.ndarray]]) -> Stats:
     """Per-dimension mean and std over every step of every episode, for each key of the (T, D) arrays given."""
     sums: dict[str, np.ndarray] = {}
     sqs: dict[str, np.ndarray] = {}
@@ -101,15 +88,10 @@ def stats_from_arrays(episodes: Iterable[Mapping[str, np.ndarray]]) -> dict[str,
     return stats
 
 
-def compute_stats(dataset: EpisodeDataset) -> dict[str, dict[str, torch.Tensor]]:
-    """Statistics of the action and every low-dim key of an episode dataset (images are not read)."""
-
-    def arrays():
-        for path in dataset.files:
-            ep = read_episode(path, dataset.lowdim_keys, (), dataset.action_dim)
-            yield {"action": ep["action"], **ep["lowdim"]}
-
-    return stats_from_arrays(arrays())
+def dataset_stats(dataset: Dataset) -> Stats:
+    """Statistics of the action and every vector observation of a dataset whose items can be read without their
+    images (``dataset.lowdim_arrays(i)`` -> {"action": (T, A), key: (T, D)})."""
+    return stats_from_arrays(dataset.lowdim_arrays(i) for i in range(len(dataset)))
 
 
 def trajectory_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int, num_workers: int,
@@ -122,117 +104,143 @@ def trajectory_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: in
                       persistent_workers=num_workers > 0)
 
 
-class EpisodeDataModule(L.LightningDataModule):
-    """Episodes in the project's (= ACT's) layout from ``data_dir``.
-
+class TrajectoryDataModule(L.LightningDataModule):
+    """
     Args:
-        data_dir: directory of ``episode_{i}.hdf5`` files.
-        lowdim_keys: vectors under /observations to use (None: all of them).
-        cameras: cameras under /observations/images to use.
-        image_size: (H, W) to resize frames to, or None to keep them.
+        obs_keys: observation keys the policy receives (None: the subclass's default).
+        image_size: (H, W) to resize camera frames to, or None to keep them.
         batch_size: trajectories per batch.
-        val_fraction: share of episodes held out for validation (at least one when there are two or more).
-        split_seed: seed of the train/validation split and of the per-epoch shuffling.
+        val_fraction: share of trajectories held out for validation when the data has no filter keys.
+        split_seed: seed of that split and of the per-epoch shuffling.
         num_workers: data-loader worker processes.
         bucket: group trajectories of similar length into batches (less padding).
     """
 
-    def __init__(
-        self,
-        data_dir: str = "data/episodes",
-        lowdim_keys: list[str] | None = None,
-        cameras: list[str] | None = None,
-        image_size: tuple[int, int] | None = None,
-        batch_size: int = 8,
-        val_fraction: float = 0.1,
-        split_seed: int = 0,
-        num_workers: int = 0,
-        bucket: bool = True,
-    ) -> None:
+    def __init__(self, obs_keys: Sequence[str] | None = None, image_size: Sequence[int] | None = None, batch_size: int = 16,
+                 val_fraction: float = 0.1, split_seed: int = 0, num_workers: int = 0, bucket: bool = True) -> None:
         super().__init__()
-        self.bucket = bucket
         if not 0 <= val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        self.data_dir = Path(data_dir)
-        self.lowdim_keys_arg, self.cameras = lowdim_keys, list(cameras or [])
-        self.image_size = tuple(image_size) if image_size else None
-        self.batch_size, self.val_fraction, self.split_seed, self.num_workers = batch_size, val_fraction, split_seed, num_workers
-        self.train_set: EpisodeDataset | None = None
-        self.val_set: EpisodeDataset | None = None
-        self.stats: dict[str, dict[str, torch.Tensor]] | None = None
+        self.obs_keys_arg = list(obs_keys) if obs_keys is not None else None
+        self.image_size = tuple(int(d) for d in image_size) if image_size else None
+        self.batch_size, self.val_fraction, self.split_seed = batch_size, val_fraction, split_seed
+        self.num_workers, self.bucket = num_workers, bucket
+        self.task_index: int | None = None
+        self.train_set: Dataset | None = None
+        self.val_set: Dataset | None = None
+        self.stats: Stats | None = None
 
-    # --------------------------------------------------------------------------------------- what the data is
-    def file_spec(self) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]], int]:
-        """(low-dim shapes, camera shapes (H, W, 3), action dim) as the files on disk say."""
-        files = list_episodes(self.data_dir)
-        if not files:
-            raise FileNotFoundError(f"no episode_*.hdf5 files in {str(self.data_dir)!r}")
-        return episode_keys(files[0])
+    # ---------------------------------------------------------------------------------- what a format answers
+    def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
+        raise NotImplementedError
 
-    def raw_spec(self) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]], int]:
-        """Subclasses that generate their data know the spec before the files exist; the base reads a file."""
-        return self.file_spec()
+    def trajectory_ids(self) -> list[Any]:
+        raise NotImplementedError
+
+    def filter_split(self) -> tuple[list[Any], list[Any]] | None:
+        return None
+
+    def make_dataset(self, ids: list[Any], train: bool) -> Dataset:
+        raise NotImplementedError
+
+    def data_ready(self) -> bool:
+        return True
+
+    def generate(self) -> None:
+        """Make the missing data (scripted demonstrations); formats that read only existing data raise."""
+        raise FileNotFoundError(f"{type(self).__name__}: the data is missing and this data module cannot generate it")
+
+    def env_factory(self, task: int | None = None) -> Callable[..., Any] | None:
+        """A picklable ``(render_mode=None) -> gymnasium.Env`` matching this data for rollouts, or None."""
+        return None
+
+    # ----------------------------------------------------------------------------------------- what the data is
+    def default_obs_keys(self, shapes: Mapping[str, tuple[int, ...]]) -> list[str]:
+        return sorted(k for k, s in shapes.items() if not is_camera(s))
 
     @property
-    def lowdim_keys(self) -> list[str]:
-        lowdim, _, _ = self.raw_spec()
-        return list(self.lowdim_keys_arg) if self.lowdim_keys_arg is not None else sorted(lowdim)
+    def obs_keys(self) -> list[str]:
+        if self.obs_keys_arg is not None:
+            return list(self.obs_keys_arg)
+        return self.default_obs_keys(self.stored_shapes()[0])
+
+    def describe_source(self) -> str:
+        return type(self).__name__
 
     @property
     def obs_spec(self) -> dict[str, list[int]]:
         """Per-step shape of each observation the policy receives: (D,) vectors, (3, H, W) cameras."""
-        lowdim, images, _ = self.raw_spec()
-        spec: dict[str, list[int]] = {}
-        for k in self.lowdim_keys:
-            if k not in lowdim:
-                raise KeyError(f"{self.data_dir}: low-dim key {k!r} not in the episodes (has: {sorted(lowdim)})")
-            spec[k] = list(lowdim[k])
-        for cam in self.cameras:
-            if cam not in images:
-                raise KeyError(f"{self.data_dir}: camera {cam!r} not in the episodes (has: {sorted(images)})")
-            h, w = self.image_size or images[cam][:2]
-            spec[cam] = [3, int(h), int(w)]
-        return spec
+        shapes, _ = self.stored_shapes()
+        spec = {}
+        for k in self.obs_keys:
+            if k not in shapes:
+                raise KeyError(f"{self.describe_source()}: unknown observation key {k!r} (has: {sorted(shapes)})")
+            spec[k] = policy_shape(shapes[k], self.image_size)
+        return {**spec, **self.extra_spec()}
+
+    def extra_spec(self) -> dict[str, list[int]]:
+        """Observations the data module adds to the stored ones (a task code)."""
+        return {}
+
+    @property
+    def cameras(self) -> list[str]:
+        shapes, _ = self.stored_shapes()
+        return [k for k in self.obs_keys if k in shapes and is_camera(shapes[k])]
 
     @property
     def action_dim(self) -> int:
-        return self.raw_spec()[2]
+        return self.stored_shapes()[1]
 
-    def env_factory(self) -> Callable[..., Any] | None:
-        """A picklable ``(render_mode=None) -> gymnasium.Env`` matching this data for rollouts, or None."""
-        return None
+    @property
+    def cached_features(self) -> list[str]:
+        """Cameras served as cached frozen-backbone features instead of frames (linked to ``model.cached_features``)."""
+        return []
+
+    # ------------------------------------------------------------------------------------------ task selection
+    @property
+    def num_tasks(self) -> int:
+        return 1
+
+    @property
+    def task_names(self) -> list[str]:
+        return [self.describe_source()]
+
+    def select_task(self, task: int | None) -> None:
+        """Serve only task ``task`` (None: all tasks); the next ``setup`` builds its datasets."""
+        if task is not None and not 0 <= task < self.num_tasks:
+            raise ValueError(f"task {task} out of range (0..{self.num_tasks - 1})")
+        self.task_index = task
+        self.train_set = self.val_set = None
 
     # --------------------------------------------------------------------------------------------- lifecycle
     def prepare_data(self) -> None:
-        list_episodes(self.data_dir)  # fail early with the path when it is missing
+        if not self.data_ready():
+            self.generate()
+
+    def splits(self) -> tuple[list[Any], list[Any]]:
+        found = self.filter_split()
+        return found if found is not None else split_ids(self.trajectory_ids(), self.val_fraction, self.split_seed)
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
-        files = list_episodes(self.data_dir)
-        if not files:
-            raise FileNotFoundError(f"no episode_*.hdf5 files in {str(self.data_dir)!r}")
-        spec = self.obs_spec  # validates the configured keys against the files
-        n_val = int(round(len(files) * self.val_fraction))
-        if self.val_fraction > 0 and len(files) > 1:
-            n_val = min(max(n_val, 1), len(files) - 1)
-        perm = torch.randperm(len(files), generator=torch.Generator().manual_seed(self.split_seed)).tolist()
-        val_files = [files[i] for i in sorted(perm[:n_val])]
-        train_files = [files[i] for i in sorted(perm[n_val:])]
-        lowdim = [k for k, s in spec.items() if len(s) == 1]
-        make = lambda fs: EpisodeDataset(fs, lowdim, self.cameras, self.action_dim, self.image_size)  # noqa: E731
-        self.train_set, self.val_set = make(train_files), make(val_files)
-        self.stats = compute_stats(self.train_set)
+        _ = self.obs_spec  # validates the configured keys against the data
+        train, val = self.splits()
+        self.train_set, self.val_set = self.make_dataset(train, True), self.make_dataset(val, False)
+        if self.stats is None:
+            self.stats = self.compute_stats(train)
 
-    def _loader(self, dataset: EpisodeDataset, shuffle: bool) -> DataLoader:
+    def compute_stats(self, train_ids: list[Any]) -> Stats:
+        return dataset_stats(self.make_dataset(train_ids, False))
+
+    def _loader(self, dataset: Dataset | None, shuffle: bool) -> DataLoader:
+        assert dataset is not None, "setup() first"
         return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers, self.bucket)
 
     def train_dataloader(self) -> DataLoader:
-        assert self.train_set is not None, "setup() first"
         return self._loader(self.train_set, shuffle=True)
 
     def val_dataloader(self) -> DataLoader:
-        assert self.val_set is not None, "setup() first"
         return self._loader(self.val_set, shuffle=False)
 
     def test_dataloader(self) -> DataLoader:

@@ -1,4 +1,5 @@
-"""The project's trajectory files: one HDF5 file per episode, in ACT's layout (so ACT datasets read unchanged).
+"""ACT's episode files, the project's own layout too (so ACT datasets read unchanged): the format, its reader
+``EpisodeDataset`` and ``EpisodeDataModule``. One HDF5 file per episode:
 
     episode_{i}.hdf5
       attrs: sim (bool), and optionally mtil_info (JSON)
@@ -21,6 +22,12 @@ from typing import Any
 
 import h5py
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from mtil.batch import ACTION, INDEX, OBS
+from datamodules.base import TrajectoryDataModule, is_camera
 
 EPISODE_RE = re.compile(r"^episode_(\d+)\.hdf5$")
 
@@ -123,3 +130,119 @@ def read_episode(path: str | Path, lowdim_keys: Sequence[str], cameras: Sequence
         if len(arr) != len(action):
             raise ValueError(f"{path}: {key!r} has {len(arr)} steps but 'action' has {len(action)}")
     return {"action": action, "lowdim": lowdim, "images": images}
+
+
+# ------------------------------------------------------------------------------------------------- the reader
+class EpisodeDataset(Dataset):
+    """Item i: {OBS: {key: (T, D) float32, camera: (T, 3, H, W) uint8}, ACTION: (T, A), INDEX: i}, one file per
+    item, opened on demand (image datasets never have to fit in memory)."""
+
+    def __init__(self, files: list[Path], lowdim_keys: list[str], cameras: list[str], action_dim: int,
+                 image_size: tuple[int, int] | None = None) -> None:
+        self.files, self.lowdim_keys, self.cameras = files, lowdim_keys, cameras
+        self.action_dim, self.image_size = action_dim, image_size
+        self.feature_dirs: dict[str, Path] = {}  # camera -> cached frozen-backbone features (episode_i.npy)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def lengths(self) -> list[int]:
+        """Steps of every episode, from the file metadata only (no arrays read)."""
+        out = []
+        for p in self.files:
+            with _open(p) as f:
+                out.append(int(_dataset(f, p, "action").shape[0]))
+        return out
+
+    def lowdim_arrays(self, i: int) -> dict[str, np.ndarray]:
+        ep = read_episode(self.files[i], self.lowdim_keys, (), self.action_dim)
+        return {"action": ep["action"], **ep["lowdim"]}
+
+    def frames(self, i: int, cam: str) -> torch.Tensor:
+        """(T, 3, H, W) uint8 frames of one camera of episode i, resized as configured."""
+        return self._frames(read_episode(self.files[i], [], [cam], self.action_dim)["images"][cam])
+
+    def _frames(self, frames: np.ndarray) -> torch.Tensor:
+        img = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (T, 3, H, W)
+        if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
+            img = F.interpolate(img.float(), size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
+            img = img.round().clamp(0, 255).to(torch.uint8)
+        return img
+
+    def describe(self, i: int) -> str:
+        """Where item i comes from (recorded with exported shards)."""
+        return str(self.files[i])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        live = [c for c in self.cameras if c not in self.feature_dirs]
+        ep = read_episode(self.files[i], self.lowdim_keys, live, self.action_dim)
+        obs: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in ep["lowdim"].items()}
+        for cam, d in self.feature_dirs.items():
+            obs[cam] = torch.from_numpy(np.load(d / f"{self.files[i].stem}.npy").astype(np.float32))  # (T, F)
+        for cam, frames in ep["images"].items():
+            obs[cam] = self._frames(frames)
+        return {OBS: obs, ACTION: torch.from_numpy(ep["action"]), INDEX: i}
+
+
+class EpisodeDataModule(TrajectoryDataModule):
+    """Episodes in the project's (= ACT's) layout from ``data_dir``.
+
+    Args:
+        data_dir: directory of ``episode_{i}.hdf5`` files.
+        lowdim_keys: vectors under /observations to use (None: all of them).
+        cameras: cameras under /observations/images to use.
+        Other arguments: see ``TrajectoryDataModule`` (the split is by episode file).
+    """
+
+    def __init__(self, data_dir: str = "data/episodes", lowdim_keys: list[str] | None = None, cameras: list[str] | None = None,
+                 image_size: tuple[int, int] | None = None, batch_size: int = 8, val_fraction: float = 0.1,
+                 split_seed: int = 0, num_workers: int = 0, bucket: bool = True) -> None:
+        super().__init__(None, image_size, batch_size, val_fraction, split_seed, num_workers, bucket)
+        self.data_dir = Path(data_dir)
+        self.lowdim_keys_arg, self.camera_args = lowdim_keys, list(cameras or [])
+
+    def file_spec(self) -> tuple[dict[str, tuple[int, ...]], int]:
+        """(per-step shapes: low-dim (D,), cameras (H, W, 3); action dim) as the files on disk say."""
+        files = list_episodes(self.data_dir)
+        if not files:
+            raise FileNotFoundError(f"no episode_*.hdf5 files in {str(self.data_dir)!r}")
+        lowdim, images, action_dim = episode_keys(files[0])
+        return {**lowdim, **images}, action_dim
+
+    def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
+        return self.file_spec()
+
+    def describe_source(self) -> str:
+        return str(self.data_dir)
+
+    @property
+    def lowdim_keys(self) -> list[str]:
+        shapes, _ = self.stored_shapes()
+        return list(self.lowdim_keys_arg) if self.lowdim_keys_arg is not None else sorted(k for k, s in shapes.items() if not is_camera(s))
+
+    @property
+    def obs_keys(self) -> list[str]:
+        return self.lowdim_keys + self.camera_args
+
+    @property
+    def obs_spec(self) -> dict[str, list[int]]:
+        shapes, _ = self.stored_shapes()
+        for k in self.obs_keys:
+            kind = "camera" if k in self.camera_args else "low-dim key"
+            found = sorted(n for n, s in shapes.items() if is_camera(s) == (kind == "camera"))
+            if k not in found:
+                raise KeyError(f"{self.data_dir}: {kind} {k!r} not in the episodes (has: {found})")
+        return super().obs_spec
+
+    def trajectory_ids(self) -> list[Path]:
+        files = list_episodes(self.data_dir)
+        if not files:
+            raise FileNotFoundError(f"no episode_*.hdf5 files in {str(self.data_dir)!r}")
+        return files
+
+    def make_dataset(self, ids: list[Path], train: bool) -> EpisodeDataset:
+        return EpisodeDataset(ids, self.lowdim_keys, self.camera_args, self.action_dim, self.image_size)
+
+    def data_ready(self) -> bool:
+        list_episodes(self.data_dir)  # fails early (in prepare_data) with the path when it is missing
+        return True

@@ -19,15 +19,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
-import h5py
-import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
-from datamodules.base import stats_from_arrays, trajectory_loader
-from datamodules.multitask import TASK_KEY, Concat, TaskTagged, WithTaskCode
-from datamodules.robomimic import DemoDataset, _open, demo_names
+from datamodules.base import TrajectoryDataModule, dataset_stats, split_ids
+from datamodules.demos import DemoDataset, demo_names, open_demo_file
+from datamodules.multitask import TASK_KEY, Concat, WithTaskCode, tag_tasks
 
 DEFAULT_KEYS = ["agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states"]
 SUFFIX = "_demo.hdf5"
@@ -38,7 +35,7 @@ class LiberoTask:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        with _open(path) as f:
+        with open_demo_file(path) as f:
             if "data" not in f:
                 raise KeyError(f"{path}: no 'data' group (not a LIBERO/robomimic file?)")
             attrs = f["data"].attrs
@@ -62,7 +59,7 @@ class LiberoTask:
         self.language = str(self.problem.get("language_instruction", self.name.replace("_", " ")))
 
 
-class LiberoDataModule(L.LightningDataModule):
+class LiberoDataModule(TrajectoryDataModule):
     """
     Args:
         path: a LIBERO HDF5 file (one task) or a folder of ``*_demo.hdf5`` files (a suite).
@@ -87,26 +84,21 @@ class LiberoDataModule(L.LightningDataModule):
                  text_encoder: str | None = None, suite: str | None = None, val_fraction: float = 0.1, split_seed: int = 0, batch_size: int = 16,
                  num_workers: int = 0, bucket: bool = True, python: str | None = None, horizon: int = 600,
                  settle_steps: int = 5) -> None:
-        super().__init__()
+        super().__init__(list(obs_keys or DEFAULT_KEYS), None, batch_size, val_fraction, split_seed, num_workers, bucket)
         self.save_hyperparameters()
         if task_embedding not in ("learned", "text", "none"):
             raise ValueError(f"task_embedding must be 'learned', 'text' or 'none', got {task_embedding!r}")
-        if task_embedding == "text" and not text_encoder:
-            raise ValueError("task_embedding: text needs text_encoder (a local model directory)")
-        self.path, self.obs_keys = Path(path), list(obs_keys or DEFAULT_KEYS)
-        self.task_embedding, self.suite, self.python = task_embedding, suite, python
-        self.val_fraction, self.split_seed, self.batch_size = val_fraction, split_seed, batch_size
-        self.num_workers, self.bucket, self.horizon, self.settle_steps = num_workers, bucket, horizon, settle_steps
+        if task_embedding == "text" and not (text_encoder and Path(text_encoder).is_dir()):
+            raise (FileNotFoundError(f"text_encoder {text_encoder!r} is not a local model directory") if text_encoder
+                   else ValueError("task_embedding: text needs text_encoder (a local model directory)"))
+        self.path, self.task_embedding, self.text_encoder = Path(path), task_embedding, text_encoder
+        self.suite, self.python, self.horizon, self.settle_steps = suite, python, horizon, settle_steps
         self.files = self._files(tasks)
-        self.tasks = [LiberoTask(p) for p in self.files]
-        self.task_index = task_index
+        self._tasks: list[LiberoTask | None] = [None] * len(self.files)
+        self._check_keys(0)  # the first file now (fail fast); the others when they are read
         if task_index is not None:
             self.select_task(task_index)
-        self._check_keys()
-        self.codes = self._task_codes(text_encoder) if task_embedding != "none" else None
-        self.stats: dict[str, dict[str, torch.Tensor]] | None = None
-        self.train_set: Concat | None = None
-        self.val_set: Concat | None = None
+        self._codes: np.ndarray | None = None
         self._splits: list[tuple[list[str], list[str]]] | None = None
 
     def _files(self, tasks: list[str] | None) -> list[Path]:
@@ -124,51 +116,51 @@ class LiberoDataModule(L.LightningDataModule):
             raise KeyError(f"{self.path}: no file for task(s) {missing} (have: {sorted(found)})")
         return [found[t] for t in tasks]
 
-    def _check_keys(self) -> None:
-        for t in self.tasks:
-            for k in self.obs_keys:
-                if k not in t.shapes:
-                    raise KeyError(f"{t.path}: observation key {k!r} not in the demos (have: {sorted(t.shapes)})")
-        first = self.tasks[0]
-        for t in self.tasks[1:]:
-            if any(t.shapes[k] != first.shapes[k] for k in self.obs_keys) or t.action_dim != first.action_dim:
-                raise ValueError(f"{t.path}: observation shapes or action dim differ from {first.path}")
+    def task(self, i: int) -> LiberoTask:
+        """What file i says about its task (read on first use)."""
+        if self._tasks[i] is None:
+            self._tasks[i] = LiberoTask(self.files[i])
+        return self._tasks[i]
 
-    def _task_codes(self, text_encoder: str | None) -> np.ndarray:
-        """(K, D) per-task vectors: one-hot codes, or the instructions' text embeddings."""
-        if self.task_embedding == "learned":
-            return np.eye(self.num_tasks, dtype=np.float32)
-        return embed_instructions([t.language for t in self.tasks], text_encoder)
+    @property
+    def tasks(self) -> list[LiberoTask]:
+        return [self.task(i) for i in range(len(self.files))]
 
-    # ---------------------------------------------------------------------------------------- task sequence
+    def _check_keys(self, i: int) -> None:
+        t, first = self.task(i), self.task(0)
+        for k in self.obs_keys:
+            if k not in t.shapes:
+                raise KeyError(f"{t.path}: observation key {k!r} not in the demos (have: {sorted(t.shapes)})")
+        if any(t.shapes[k] != first.shapes[k] for k in self.obs_keys) or t.action_dim != first.action_dim:
+            raise ValueError(f"{t.path}: observation shapes or action dim differ from {first.path}")
+
+    @property
+    def codes(self) -> np.ndarray | None:
+        """(K, D) per-task vectors: one-hot codes, or the instructions' text embeddings (None: no task code)."""
+        if self.task_embedding == "none":
+            return None
+        if self._codes is None:
+            self._codes = (np.eye(self.num_tasks, dtype=np.float32) if self.task_embedding == "learned"
+                           else embed_instructions([t.language for t in self.tasks], self.text_encoder))
+        return self._codes
+
+    # ------------------------------------------------------------------------------------------ what it serves
     @property
     def num_tasks(self) -> int:
-        return len(self.tasks)
+        return len(self.files)
 
     @property
     def task_names(self) -> list[str]:
         return [t.name for t in self.tasks]
 
-    def select_task(self, task: int | None) -> None:
-        if task is not None and not 0 <= task < self.num_tasks:
-            raise ValueError(f"task {task} out of range (0..{self.num_tasks - 1})")
-        self.task_index = task
-        self.train_set = self.val_set = None
+    def describe_source(self) -> str:
+        return str(self.path)
 
-    # ------------------------------------------------------------------------------------------------ spec
-    @property
-    def obs_spec(self) -> dict[str, list[int]]:
-        spec = {}
-        for k in self.obs_keys:
-            shape = self.tasks[0].shapes[k]
-            spec[k] = [shape[2], shape[0], shape[1]] if len(shape) == 3 else list(shape)
-        if self.codes is not None:
-            spec[TASK_KEY] = [int(self.codes.shape[1])]
-        return spec
+    def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
+        return self.task(0).shapes, self.task(0).action_dim
 
-    @property
-    def action_dim(self) -> int:
-        return self.tasks[0].action_dim
+    def extra_spec(self) -> dict[str, list[int]]:
+        return {TASK_KEY: [int(self.codes.shape[1])]} if self.codes is not None else {}
 
     def env_factory(self, task: int | None = None) -> Callable[..., Any]:
         from mtil.envs import libero_env
@@ -176,7 +168,7 @@ class LiberoDataModule(L.LightningDataModule):
 
         k = self.task_index if task is None else task
         k = 0 if k is None else k
-        t = self.tasks[k]
+        t = self.task(k)
         python = self.python or os.environ.get("MTIL_LIBERO_PYTHON")
         factory = RemoteEnvFactory(
             f"{Path(libero_env.__file__).resolve()}:LiberoEnv",
@@ -188,50 +180,27 @@ class LiberoDataModule(L.LightningDataModule):
         return WithTaskCode(factory, self.codes[k]) if self.codes is not None else factory
 
     # ------------------------------------------------------------------------------------------- lifecycle
-    def _split(self, t: LiberoTask, i: int) -> tuple[list[str], list[str]]:
-        g = torch.Generator().manual_seed(self.split_seed * 1009 + i)
-        perm = torch.randperm(len(t.demos), generator=g).tolist()
-        n_val = min(max(int(round(len(t.demos) * self.val_fraction)), 1 if len(t.demos) > 1 else 0), len(t.demos) - 1)
-        return [t.demos[j] for j in sorted(perm[n_val:])], [t.demos[j] for j in sorted(perm[:n_val])]
-
-    def _dataset(self, i: int, demos: list[str]) -> DemoDataset:
-        return DemoDataset(self.files[i], demos, self.obs_keys, flip_images=self.tasks[i].flip)
+    def _task_splits(self) -> list[tuple[DemoDataset, DemoDataset]]:
+        """Per task, (train, val) demo datasets: a seeded split by demo within each task."""
+        if self._splits is None:
+            for i in range(self.num_tasks):
+                self._check_keys(i)
+            self._splits = [split_ids(t.demos, self.val_fraction, self.split_seed * 1009 + i) for i, t in enumerate(self.tasks)]
+        make = lambda i, demos: DemoDataset(self.files[i], demos, self.obs_keys, flip_images=self.task(i).flip)  # noqa: E731
+        return [(make(i, a), make(i, b)) for i, (a, b) in enumerate(self._splits)]
 
     def setup(self, stage: str | None = None) -> None:
-        if self._splits is None:
-            self._splits = [self._split(t, i) for i, t in enumerate(self.tasks)]
+        splits = self._task_splits()
+        codes = None if self.codes is None else list(self.codes)
         if self.stats is None:  # over every task's training demos, so that they stay fixed across a lifelong run
-            vectors = [k for k in self.obs_keys if len(self.tasks[0].shapes[k]) == 1]
-
-            def arrays():
-                for i, (train, _) in enumerate(self._splits):
-                    ds = self._dataset(i, train)
-                    for j in range(len(ds)):
-                        obs, action = ds.arrays(j, lowdim_only=True)
-                        out = {"action": action, **{k: obs[k] for k in vectors}}
-                        if self.codes is not None:
-                            out[TASK_KEY] = np.tile(self.codes[i], (len(action), 1))
-                        yield out
-
-            self.stats = stats_from_arrays(arrays())
+            every = tag_tasks(splits, range(self.num_tasks), codes)[0] if codes is not None else Concat([a for a, _ in splits])
+            self.stats = dataset_stats(every)
         if self.train_set is None:
             chosen = range(self.num_tasks) if self.task_index is None else [self.task_index]
-            sizes = [len(a) + len(b) for a, b in self._splits]
-            offsets = np.cumsum([0] + sizes).tolist()
-
-            def wrap(i: int, ds: DemoDataset, extra: int) -> Any:
-                if self.codes is not None:
-                    return TaskTagged(ds, i, self.num_tasks, offsets[i] + extra, code=self.codes[i])
-                return ds
-
-            self.train_set = Concat([wrap(i, self._dataset(i, self._splits[i][0]), 0) for i in chosen])
-            self.val_set = Concat([wrap(i, self._dataset(i, self._splits[i][1]), len(self._splits[i][0])) for i in chosen])
-
-    def train_dataloader(self) -> DataLoader:
-        return trajectory_loader(self.train_set, self.batch_size, True, self.split_seed, self.num_workers, self.bucket)
-
-    def val_dataloader(self) -> DataLoader:
-        return trajectory_loader(self.val_set, self.batch_size, False, self.split_seed, self.num_workers, self.bucket)
+            if codes is not None:
+                self.train_set, self.val_set = tag_tasks(splits, chosen, codes)
+            else:
+                self.train_set, self.val_set = Concat([splits[i][0] for i in chosen]), Concat([splits[i][1] for i in chosen])
 
 
 def embed_instructions(instructions: list[str], model_dir: str | None) -> np.ndarray:
@@ -253,45 +222,3 @@ def embed_instructions(instructions: list[str], model_dir: str | None) -> np.nda
             mask = tokens["attention_mask"].unsqueeze(-1).float()
             pooled = (out.last_hidden_state * mask).sum(1) / mask.sum(1)
     return pooled.float().numpy()
-
-
-def write_libero_file(path: str | Path, task: str, demos: int = 3, steps: tuple[int, int] = (20, 30), image_size: int = 128,
-                      suite: str = "libero_10", language: str | None = None, seed: int = 0) -> Path:
-    """A small file in LIBERO's layout with random contents (tests, and trying the loader without the data)."""
-    rng = np.random.default_rng(seed)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
-        data = f.create_group("data")
-        bddl = f"chiliocosm/bddl_files/{suite}/{task}.bddl"
-        data.attrs["problem_info"] = json.dumps({"problem_name": "libero_kitchen_tabletop_manipulation", "domain_name": "robosuite",
-                                                 "language_instruction": language or task.replace("_", " ").lower()})
-        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation", "bddl_file": bddl,
-                                             "env_kwargs": {"bddl_file_name": bddl, "camera_heights": image_size}})
-        data.attrs["bddl_file_name"] = bddl
-        data.attrs["macros_image_convention"] = "opengl"
-        total = 0
-        for d in range(demos):
-            n = int(rng.integers(steps[0], steps[1] + 1))
-            g = data.create_group(f"demo_{d}")
-            g.attrs["num_samples"] = n
-            g.attrs["init_state"] = rng.normal(size=9)
-            img = np.zeros((n, image_size, image_size, 3), np.uint8)
-            img[:, : image_size // 4] = 255  # a white band at the top of the stored (upside-down) image
-            g.create_dataset("obs/agentview_rgb", data=img)
-            g.create_dataset("obs/eye_in_hand_rgb", data=rng.integers(0, 255, (n, image_size, image_size, 3), dtype=np.uint8))
-            g.create_dataset("obs/joint_states", data=rng.normal(size=(n, 7)))
-            g.create_dataset("obs/gripper_states", data=rng.normal(size=(n, 2)))
-            g.create_dataset("obs/ee_states", data=rng.normal(size=(n, 6)))
-            g.create_dataset("actions", data=rng.uniform(-1, 1, (n, 7)))
-            g.create_dataset("states", data=rng.normal(size=(n, 9)))
-            g.create_dataset("rewards", data=np.zeros(n))
-            dones = np.zeros(n, np.uint8)
-            dones[-1] = 1
-            g.create_dataset("dones", data=dones)
-            total += n
-        data.attrs["num_demos"] = demos
-        data.attrs["total"] = total
-    os.replace(tmp, path)
-    return path

@@ -2,7 +2,7 @@
 
 The task code is a one-hot ``task`` observation (T, K); the encoder's first linear layer turns it into a learned
 task embedding (a linear map of a one-hot vector is an embedding table). ``select_task(k)`` narrows the data to
-task k (the lifelong protocol, ``mtil.lifelong``); ``env_factory(task=k)`` gives that task's environment with the
+task k (the lifelong protocol, ``mtil.lifelong.protocol``); ``env_factory(task=k)`` gives that task's environment with the
 same code added to its observations. Normalisation statistics cover all tasks, so they stay fixed across a
 lifelong run.
 """
@@ -13,13 +13,12 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
-import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset
+from torch.utils.data import ConcatDataset, Dataset
 
-from datamodules.base import instantiate, stats_from_arrays, trajectory_loader
-from datamodules.batch import ACTION, INDEX, OBS
+from datamodules.base import TrajectoryDataModule, dataset_stats, instantiate
+from mtil.batch import ACTION, INDEX, OBS
 
 TASK_KEY = "task"
 
@@ -48,6 +47,10 @@ class TaskTagged(Dataset):
         inner = self.base.describe(i) if hasattr(self.base, "describe") else str(i)
         return f"task {self.task}: {inner}"
 
+    def lowdim_arrays(self, i: int) -> dict[str, np.ndarray]:
+        arrays = self.base.lowdim_arrays(i)
+        return {**arrays, TASK_KEY: np.tile(self.code, (len(arrays["action"]), 1))}
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         item = self.base[i]
         steps = len(item[ACTION])
@@ -61,10 +64,30 @@ class Concat(ConcatDataset):
     def lengths(self) -> list[int]:
         return [n for d in self.datasets for n in d.lengths()]
 
-    def describe(self, i: int) -> str:
+    def _locate(self, i: int) -> tuple[Dataset, int]:
         d = int(np.searchsorted(self.cumulative_sizes, i, side="right"))
-        start = self.cumulative_sizes[d - 1] if d else 0
-        return self.datasets[d].describe(i - start)
+        return self.datasets[d], i - (self.cumulative_sizes[d - 1] if d else 0)
+
+    def describe(self, i: int) -> str:
+        ds, j = self._locate(i)
+        return ds.describe(j)
+
+    def lowdim_arrays(self, i: int) -> dict[str, np.ndarray]:
+        ds, j = self._locate(i)
+        return ds.lowdim_arrays(j)
+
+
+def tag_tasks(splits: Sequence[tuple[Dataset, Dataset]], chosen: Sequence[int],
+              codes: Sequence[np.ndarray] | None = None) -> tuple[Concat, Concat]:
+    """(train, val) over the ``chosen`` tasks of per-task (train, val) datasets, each item tagged with its task's
+    code (one-hot unless ``codes``); indices are unique across tasks and splits (task t's trajectories follow
+    those of tasks < t, its training ones first)."""
+    offsets = np.cumsum([0] + [len(a) + len(b) for a, b in splits]).tolist()
+    n = len(splits)
+    code = (lambda t: None) if codes is None else (lambda t: codes[t])  # noqa: E731
+    train = Concat([TaskTagged(splits[t][0], t, n, offsets[t], code(t)) for t in chosen])
+    val = Concat([TaskTagged(splits[t][1], t, n, offsets[t] + len(splits[t][0]), code(t)) for t in chosen])
+    return train, val
 
 
 class TaskCodeWrapper(gym.ObservationWrapper):
@@ -95,12 +118,12 @@ class WithTaskCode:
         return wrapped
 
 
-class MultiTaskDataModule(L.LightningDataModule):
+class MultiTaskDataModule(TrajectoryDataModule):
     """Data modules as the tasks of one sequence (e.g. memory tasks, Robomimic files).
 
     Args:
         tasks: the per-task data modules as ``{"class_path", "init_args"}``; they must agree on observation
-            keys, shapes and the action dimension.
+            keys, shapes and the action dimension. Each splits its own data.
         names: task names (default ``task0``, ``task1``, ...).
         task_index: serve only this task (None: all of them, multi-task training).
         batch_size, num_workers, bucket, split_seed: as in the other data modules.
@@ -108,28 +131,28 @@ class MultiTaskDataModule(L.LightningDataModule):
 
     def __init__(self, tasks: list[dict[str, Any]], names: list[str] | None = None, task_index: int | None = None,
                  batch_size: int = 16, num_workers: int = 0, bucket: bool = True, split_seed: int = 0) -> None:
-        super().__init__()
+        super().__init__(None, None, batch_size, 0.0, split_seed, num_workers, bucket)
         self.save_hyperparameters()
         if not tasks:
             raise ValueError("MultiTaskDataModule: no tasks")
         self.modules = [instantiate(spec, f"tasks[{i}]") for i, spec in enumerate(tasks)]
-        self.task_names = list(names) if names else [f"task{i}" for i in range(len(tasks))]
-        if len(self.task_names) != len(tasks):
-            raise ValueError(f"MultiTaskDataModule: {len(self.task_names)} names for {len(tasks)} tasks")
-        self.batch_size, self.num_workers, self.bucket, self.split_seed = batch_size, num_workers, bucket, split_seed
+        self.names = list(names) if names else [f"task{i}" for i in range(len(tasks))]
+        if len(self.names) != len(tasks):
+            raise ValueError(f"MultiTaskDataModule: {len(self.names)} names for {len(tasks)} tasks")
         self.task_index = task_index
-        self.stats: dict[str, dict[str, torch.Tensor]] | None = None
-        self.train_set: Dataset | None = None
-        self.val_set: Dataset | None = None
         spec0 = self.modules[0].obs_spec
         for i, m in enumerate(self.modules[1:], 1):
             if m.obs_spec != spec0 or m.action_dim != self.modules[0].action_dim:
-                raise ValueError(f"MultiTaskDataModule: task {i} ({self.task_names[i]}) has observations {m.obs_spec} and "
+                raise ValueError(f"MultiTaskDataModule: task {i} ({self.names[i]}) has observations {m.obs_spec} and "
                                  f"action dim {m.action_dim}; task 0 has {spec0} and {self.modules[0].action_dim}")
 
     @property
     def num_tasks(self) -> int:
         return len(self.modules)
+
+    @property
+    def task_names(self) -> list[str]:
+        return self.names
 
     @property
     def obs_spec(self) -> dict[str, list[int]]:
@@ -138,12 +161,6 @@ class MultiTaskDataModule(L.LightningDataModule):
     @property
     def action_dim(self) -> int:
         return self.modules[0].action_dim
-
-    def select_task(self, task: int | None) -> None:
-        if task is not None and not 0 <= task < self.num_tasks:
-            raise ValueError(f"task {task} out of range (0..{self.num_tasks - 1})")
-        self.task_index = task
-        self.train_set = self.val_set = None
 
     def env_factory(self, task: int | None = None) -> Callable[..., Any] | None:
         task = self.task_index if task is None else task
@@ -161,32 +178,9 @@ class MultiTaskDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         for m in self.modules:
             m.setup(stage)
-        if self.stats is None:
-            self.stats = pooled_stats([m.train_set for m in self.modules], self.num_tasks)
+        splits = [(m.train_set, m.val_set) for m in self.modules]
+        if self.stats is None:  # over every task, so that they stay fixed across a lifelong run
+            self.stats = dataset_stats(tag_tasks(splits, range(self.num_tasks))[0])
         if self.train_set is None:
             chosen = range(self.num_tasks) if self.task_index is None else [self.task_index]
-            offsets = np.cumsum([0] + [len(m.train_set) + len(m.val_set) for m in self.modules]).tolist()
-            tag = lambda t, ds, extra: TaskTagged(ds, t, self.num_tasks, offsets[t] + extra)  # noqa: E731
-            self.train_set = Concat([tag(t, self.modules[t].train_set, 0) for t in chosen])
-            self.val_set = Concat([tag(t, self.modules[t].val_set, len(self.modules[t].train_set)) for t in chosen])
-
-    def train_dataloader(self) -> DataLoader:
-        return trajectory_loader(self.train_set, self.batch_size, True, self.split_seed, self.num_workers, self.bucket)
-
-    def val_dataloader(self) -> DataLoader:
-        return trajectory_loader(self.val_set, self.batch_size, False, self.split_seed, self.num_workers, self.bucket)
-
-
-def pooled_stats(train_sets: Sequence[Dataset], num_tasks: int) -> dict[str, dict[str, torch.Tensor]]:
-    """Statistics of the action and vector observations over every task's training trajectories, plus the
-    task code's (so that the normalised code is the same whichever task is being learned)."""
-
-    def arrays():
-        for t, ds in enumerate(train_sets):
-            for i in range(len(ds)):
-                item = ds[i]
-                vectors = {k: v.numpy() for k, v in item[OBS].items() if v.ndim == 2 and v.dtype == torch.float32}
-                steps = len(item[ACTION])
-                yield {"action": item[ACTION].numpy(), **vectors, TASK_KEY: np.tile(one_hot(t, num_tasks), (steps, 1))}
-
-    return stats_from_arrays(arrays())
+            self.train_set, self.val_set = tag_tasks(splits, chosen)

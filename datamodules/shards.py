@@ -36,8 +36,8 @@ from torch.utils.data import DataLoader, IterableDataset, Sampler
 from tqdm import tqdm
 from webdataset.tariterators import group_by_keys
 
-from datamodules.base import instantiate
-from datamodules.batch import ACTION, INDEX, OBS, pad_trajectories
+from datamodules.base import TrajectoryDataModule, instantiate
+from mtil.batch import ACTION, INDEX, OBS, pad_trajectories
 from datamodules.sampling import bucket_batches, num_batches
 
 FORMAT = "mtil-trajectory-shards/1"
@@ -256,7 +256,7 @@ class StreamEpoch(Sampler[None]):
         return itertools.repeat(None)
 
 
-class ShardDataModule(L.LightningDataModule):
+class ShardDataModule(TrajectoryDataModule):
     """Trajectory shards written by ``python -m mtil export-shards``, streamed with webdataset.
 
     Args:
@@ -273,7 +273,7 @@ class ShardDataModule(L.LightningDataModule):
 
     def __init__(self, path: str = "data/shards", url_template: str | None = None, batch_size: int = 16,
                  shuffle_buffer: int = 16, bucket: bool = True, bucket_pool: int = 16, num_workers: int = 0, seed: int = 0) -> None:
-        super().__init__()
+        super().__init__(None, None, batch_size, 0.0, seed, num_workers, bucket)
         self.save_hyperparameters()
         self.path = path
         self.url_template = url_template or (path.rstrip("/") + "/{name}")
@@ -311,7 +311,10 @@ class ShardDataModule(L.LightningDataModule):
     def lengths(self, split: str) -> list[int]:
         return [n for s in self.index["splits"][split] for n in s["lengths"]]
 
-    def env_factory(self) -> Callable[..., Any] | None:
+    def describe_source(self) -> str:
+        return self.url("index.json")
+
+    def env_factory(self, task: int | None = None) -> Callable[..., Any] | None:
         """The environment of the data module the shards came from (rebuilt from its recorded arguments)."""
         src = self.index.get("source") or {}
         if "class_path" not in src:
@@ -331,7 +334,7 @@ class ShardDataModule(L.LightningDataModule):
             return torch.distributed.get_rank(), torch.distributed.get_world_size()
         return 0, 1
 
-    def _loader(self, split: str, train: bool) -> DataLoader:
+    def _stream(self, split: str, train: bool) -> DataLoader:
         shards = self.index["splits"].get(split) or []
         if not shards:
             raise ValueError(f"{self.url('index.json')}: no {split!r} shards")
@@ -348,13 +351,7 @@ class ShardDataModule(L.LightningDataModule):
         return loader
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", True)
+        return self._stream("train", True)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self.val_dataloader()
-
-    def predict_dataloader(self) -> DataLoader:
-        return self.val_dataloader()
+        return self._stream("val", False)

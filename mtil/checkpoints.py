@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from callbacks.checkpointing import CKPT_RUN_KEY
+from mtil.tracking import CKPT_RUN_KEY
 from mtil.tracking import resolve_tracking_uri
 
 RUN_ID_RE = re.compile(r"^[0-9a-f]{32}$")

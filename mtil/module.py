@@ -1,8 +1,10 @@
-"""``MTILModule``: trains an ``MTILPolicy`` on whole padded trajectories (no truncated back-propagation).
+"""Lightning modules that train a policy on whole padded trajectories (no truncated back-propagation).
 
-The module owns the loss, the optimiser, the metrics and the logging; the network is ``mtil.policy.MTILPolicy``.
-Each batch is the model's parallel scan over B full trajectories; chunk targets are built per step and the
-loss averages over valid (step, chunk offset) pairs only.
+``PolicyModule`` owns the loss, the optimiser, the metrics and the logging for any policy with the interface of
+``mtil.policy.MTILPolicy`` (``forward(obs) -> ((B, L, K, A) normalised chunks, state)``, ``normalizer``,
+``chunk_size``, ``step``); ``MTILModule`` is that module with an ``MTILPolicy`` built from its arguments (what the
+configs name). Each batch is the policy's parallel pass over B full trajectories; chunk targets are built per step
+and the loss averages over valid (step, chunk offset) pairs only.
 """
 
 from __future__ import annotations
@@ -13,37 +15,33 @@ from typing import Any, Literal
 
 import lightning as L
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torchmetrics import MeanMetric, MeanSquaredError, MeanAbsoluteError
 
-from datamodules.batch import ACTION, LENGTH, MASK, OBS
+from mtil.batch import ACTION, LENGTH, MASK, OBS
 from mtil.losses import ChunkPadding, chunk_targets, masked_chunk_loss
 from mtil.nn.backbone import BackboneConfig
 from mtil.nn.encoders import EncoderConfig
 from mtil.policy import MTILPolicy
 
 
-class MTILModule(L.LightningModule):
+class PolicyModule(L.LightningModule):
     """
     Args:
-        obs_spec, action_dim: linked from the data module (``data.obs_spec``, ``data.action_dim``).
-        chunk_size, history, backbone, encoder: the policy (see ``MTILPolicy``).
+        policy: the network (see the module docstring for the interface it needs).
         loss: ``mse`` (the paper) or ``l1`` (ACT).
         chunk_padding: ``repeat_last`` (the paper: targets past the end repeat the last action) or ``mask`` (ACT).
         lr, weight_decay, betas: AdamW; norms, biases and the SSM's A_log, dt_bias, D get no weight decay.
         warmup_steps: linear warm-up from 0.
         schedule_steps: length of the cosine decay; None uses the trainer's estimate of the total steps.
         min_lr_ratio: the cosine's floor as a fraction of ``lr``.
+        cached_features: cameras whose frozen-backbone features the data module serves instead of frames
+            (linked from ``data.cached_features``); the module asks the data module to compute them at set-up.
     """
 
     def __init__(
         self,
-        obs_spec: dict[str, list[int]],
-        action_dim: int,
-        chunk_size: int = 20,
-        history: str = "full",
-        backbone: BackboneConfig = BackboneConfig(),  # noqa: B008 - a frozen-by-convention config, never mutated
-        encoder: EncoderConfig = EncoderConfig(),  # noqa: B008
+        policy: nn.Module,
         loss: Literal["mse", "l1"] = "mse",
         chunk_padding: ChunkPadding = "repeat_last",
         lr: float = 3e-4,
@@ -52,20 +50,21 @@ class MTILModule(L.LightningModule):
         warmup_steps: int = 100,
         schedule_steps: int | None = None,
         min_lr_ratio: float = 0.1,
+        cached_features: list[str] | None = None,
     ) -> None:
         super().__init__()
         if loss not in ("mse", "l1"):
             raise ValueError(f"loss must be 'mse' or 'l1', got {loss!r}")
         if chunk_padding not in ("repeat_last", "mask"):
             raise ValueError(f"chunk_padding must be 'repeat_last' or 'mask', got {chunk_padding!r}")
-        self.save_hyperparameters()
-        # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters
-        backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
-        encoder = EncoderConfig(**encoder) if isinstance(encoder, dict) else encoder
-        self.policy = MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder)
+        self.policy = policy
+        self.loss_kind, self.chunk_padding = loss, chunk_padding
+        self.lr, self.weight_decay, self.betas = lr, weight_decay, tuple(betas)
+        self.warmup_steps, self.schedule_steps, self.min_lr_ratio = warmup_steps, schedule_steps, min_lr_ratio
+        self.cached_features = list(cached_features or [])
         self.val_loss = MeanMetric()
-        self.val_mse = MeanSquaredError(num_outputs=action_dim)
-        self.val_mae = MeanAbsoluteError(num_outputs=action_dim)
+        self.val_mse = MeanSquaredError(num_outputs=policy.action_dim)
+        self.val_mae = MeanAbsoluteError(num_outputs=policy.action_dim)
         # extra training-loss terms f(policy) -> scalar, e.g. the EWC penalty of the lifelong protocol
         self.regularizers: list[Callable[[torch.nn.Module], Tensor]] = []
 
@@ -76,16 +75,16 @@ class MTILModule(L.LightningModule):
         stats = getattr(dm, "stats", None)
         if not bool(self.policy.normalizer.initialized) and stats is not None:
             self.policy.normalizer.set_stats(stats)
-        if getattr(dm, "cache_features", False):  # frozen camera features computed once by this policy's encoder
+        if self.cached_features:  # frozen camera features computed once by this policy's encoder
             dm.attach_feature_cache(self.policy.encoder, device=self.trainer.strategy.root_device)
 
     # ------------------------------------------------------------------------------------------------- loss
     def model_step(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Returns (loss, count, predictions, normalised targets, valid mask)."""
-        pred, _ = self.policy(batch[OBS])  # (B, L, K, A)
+        pred, _ = self.policy(batch[OBS], cached=self.cached_features)  # (B, L, K, A)
         actions = self.policy.normalizer.normalize_action(batch[ACTION])
-        targets, valid = chunk_targets(actions, batch[LENGTH], self.hparams.chunk_size, self.hparams.chunk_padding)
-        loss, count = masked_chunk_loss(pred, targets, valid, self.hparams.loss)
+        targets, valid = chunk_targets(actions, batch[LENGTH], self.policy.chunk_size, self.chunk_padding)
+        loss, count = masked_chunk_loss(pred, targets, valid, self.loss_kind)
         return loss, count, pred, targets, valid
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
@@ -135,12 +134,11 @@ class MTILModule(L.LightningModule):
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         """Action chunks (B, L, K, A) in environment units."""
-        pred, _ = self.policy(batch[OBS])
+        pred, _ = self.policy(batch[OBS], cached=self.cached_features)
         return self.policy.normalizer.unnormalize_action(pred)
 
     # ------------------------------------------------------------------------------------------ optimiser
     def configure_optimizers(self) -> dict[str, Any]:
-        hp = self.hparams
         decay, no_decay = [], []
         for name, p in self.policy.named_parameters():
             if not p.requires_grad:
@@ -148,11 +146,11 @@ class MTILModule(L.LightningModule):
             skip = p.ndim < 2 or getattr(p, "_no_weight_decay", False)
             (no_decay if skip else decay).append(p)
         opt = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": hp.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-            lr=hp.lr, betas=tuple(hp.betas),
+            [{"params": decay, "weight_decay": self.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=self.lr, betas=self.betas,
         )
-        total = hp.schedule_steps or max(int(self.trainer.estimated_stepping_batches), 1)
-        warmup, floor = hp.warmup_steps, hp.min_lr_ratio
+        total = self.schedule_steps or max(int(self.trainer.estimated_stepping_batches), 1)
+        warmup, floor = self.warmup_steps, self.min_lr_ratio
 
         def lr_lambda(step: int) -> float:
             if step < warmup:
@@ -162,3 +160,39 @@ class MTILModule(L.LightningModule):
 
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "name": "lr"}}
+
+
+class MTILModule(PolicyModule):
+    """``PolicyModule`` training an ``MTILPolicy``.
+
+    Args:
+        obs_spec, action_dim: linked from the data module (``data.obs_spec``, ``data.action_dim``).
+        chunk_size, history, backbone, encoder: the policy (see ``MTILPolicy``).
+        Other arguments: see ``PolicyModule``.
+    """
+
+    def __init__(
+        self,
+        obs_spec: dict[str, list[int]],
+        action_dim: int,
+        chunk_size: int = 20,
+        history: str = "full",
+        backbone: BackboneConfig = BackboneConfig(),  # noqa: B008 - a frozen-by-convention config, never mutated
+        encoder: EncoderConfig = EncoderConfig(),  # noqa: B008
+        loss: Literal["mse", "l1"] = "mse",
+        chunk_padding: ChunkPadding = "repeat_last",
+        lr: float = 3e-4,
+        weight_decay: float = 0.01,
+        betas: tuple[float, float] = (0.9, 0.95),
+        warmup_steps: int = 100,
+        schedule_steps: int | None = None,
+        min_lr_ratio: float = 0.1,
+        cached_features: list[str] | None = None,
+    ) -> None:
+        # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters
+        backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
+        encoder = EncoderConfig(**encoder) if isinstance(encoder, dict) else encoder
+        policy = MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder)
+        super().__init__(policy, loss, chunk_padding, lr, weight_decay, betas, warmup_steps, schedule_steps, min_lr_ratio,
+                         cached_features)
+        self.save_hyperparameters()

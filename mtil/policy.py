@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -60,19 +60,17 @@ class MTILPolicy(nn.Module):
         self.head = mlp(backbone.d_model, backbone.d_model, chunk_size * action_dim, 2)
 
     # ------------------------------------------------------------------------------------------------ checks
-    def check_obs(self, obs: Mapping[str, Tensor], lead_dims: int) -> None:
-        """Every key present with shape (*lead, *spec), and all keys sharing the same leading dims."""
+    def check_obs(self, obs: Mapping[str, Tensor], lead_dims: int, cached: Collection[str] = ()) -> None:
+        """Every key present with shape (*lead, *spec) (a camera in ``cached``: (*lead, feature_dim) features of
+        its frozen backbone), and all keys sharing the same leading dims."""
         missing = sorted(set(self.obs_spec) - set(obs))
         if missing:
             raise ValueError(f"MTILPolicy: observation keys {missing} missing; got {sorted(obs)}")
         lead = None
         for k, spec in self.obs_spec.items():
             shape = tuple(obs[k].shape)
-            if k in self.encoder.images and self.encoder.images[k].cfg.frozen and lead_dims == 2:
-                feats = (self.encoder.images[k].feature_dim,)  # cached features of a frozen camera encoder
-                if shape[lead_dims:] == feats and (lead is None or shape[:lead_dims] == lead):
-                    lead = shape[:lead_dims]
-                    continue
+            if k in cached:
+                spec = (self.encoder.images[k].feature_dim,)
             if len(shape) != lead_dims + len(spec) or shape[lead_dims:] != spec or (lead is not None and shape[:lead_dims] != lead):
                 dims = "(B, L, " if lead_dims == 2 else "(B, "
                 raise ValueError(
@@ -85,23 +83,27 @@ class MTILPolicy(nn.Module):
     def init_state(self, batch_size: int, device: torch.device | None = None) -> Any:
         return self.backbone.init_state(batch_size, device=device)
 
-    def encode(self, obs: Mapping[str, Tensor]) -> Tensor:
+    def encode(self, obs: Mapping[str, Tensor], cached: Collection[str] = ()) -> Tensor:
         """Raw observations (B, L, ...) -> x (B, L, d_model)."""
-        return self.encoder(self.normalizer.normalize_obs(obs))
+        return self.encoder(self.normalizer.normalize_obs(obs), cached=cached)
 
-    def forward(self, obs: Mapping[str, Tensor], state: Any = None) -> tuple[Tensor, Any]:
+    def forward(self, obs: Mapping[str, Tensor], state: Any = None, cached: Collection[str] = ()) -> tuple[Tensor, Any]:
         """Whole trajectories.
 
         Args:
             obs: key -> (B, L, *obs_spec[key]) raw observations (images uint8 or [0, 1] float).
             state: backbone state before step 0 (None: start of a trajectory).
+            cached: cameras given as their frozen backbone's features (B, L, feature_dim) instead of frames.
 
         Returns:
             chunks: (B, L, K, A) predicted action chunks in *normalised* action units (what the loss compares);
             the backbone state after the last step.
         """
-        self.check_obs(obs, lead_dims=2)
-        x = self.encode(obs)  # (B, L, d_model)
+        bad = [k for k in cached if k not in self.encoder.images or not self.encoder.images[k].cfg.frozen]
+        if bad:
+            raise ValueError(f"MTILPolicy: cached features need a frozen image encoder (encoder.frozen: true); not for {bad}")
+        self.check_obs(obs, lead_dims=2, cached=cached)
+        x = self.encode(obs, cached)  # (B, L, d_model)
         h, state = self.backbone(x, state)  # (B, L, d_model)
         bsz, seqlen, _ = h.shape
         return self.head(h).view(bsz, seqlen, self.chunk_size, self.action_dim), state

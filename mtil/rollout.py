@@ -14,15 +14,35 @@ import multiprocessing as mp
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from mtil.aggregation import ActionAggregator
-from mtil.policy import MTILPolicy
 
 EnvFactory = Callable[..., Any]  # (render_mode=None) -> gymnasium.Env
+
+
+class Policy(Protocol):
+    """What rollouts need of a policy (``MTILPolicy`` is one; any ``nn.Module`` with these members plugs in).
+
+    ``init_kwargs`` rebuilds the policy in a worker process as ``type(policy)(**policy.init_kwargs)``.
+    """
+
+    obs_spec: Mapping[str, Sequence[int]]
+    chunk_size: int
+    init_kwargs: dict[str, Any]
+
+    def init_state(self, batch_size: int, device: torch.device | None = None) -> Any: ...
+
+    def step(self, obs: Mapping[str, Tensor], state: Any) -> tuple[Tensor, Any]: ...
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """Evaluation seeds drawn from ``seed``: disjoint in practice from the small seeds demonstrations use."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(episodes, dtype=np.uint32)]
 
 
 @dataclass
@@ -45,7 +65,7 @@ class EpisodeResult:
     flags: dict[str, bool] = field(default_factory=dict)  # other boolean outcomes in info, e.g. final_success
 
 
-def obs_for_policy(obs: Any, policy: MTILPolicy) -> dict[str, np.ndarray]:
+def obs_for_policy(obs: Any, policy: Policy) -> dict[str, np.ndarray]:
     """Environment observation -> {policy key: array}. A bare array feeds a policy with a single vector key."""
     if isinstance(obs, Mapping):
         return {k: np.asarray(obs[k]) for k in policy.obs_spec}
@@ -56,7 +76,7 @@ def obs_for_policy(obs: Any, policy: MTILPolicy) -> dict[str, np.ndarray]:
 
 
 def run_episodes(
-    policy: MTILPolicy,
+    policy: Policy,
     make_env: EnvFactory,
     seeds: Sequence[int],
     aggregation: AggregationConfig | None = None,
@@ -144,18 +164,18 @@ def run_episodes(
     return results, frames
 
 
-def _worker(policy_state: tuple[dict, dict], make_env: EnvFactory, seeds: list[int], agg: AggregationConfig,
+def _worker(policy_state: tuple[type, dict, dict], make_env: EnvFactory, seeds: list[int], agg: AggregationConfig,
             max_steps: int | None, timeout_s: float) -> list[EpisodeResult]:
     torch.set_num_threads(1)
-    kwargs, state_dict = policy_state
-    policy = MTILPolicy(**kwargs)
+    cls, kwargs, state_dict = policy_state
+    policy = cls(**kwargs)
     policy.load_state_dict(state_dict)
     results, _ = run_episodes(policy, make_env, seeds, agg, max_steps, deadline=time.monotonic() + timeout_s)
     return results
 
 
 def run_episodes_parallel(
-    policy: MTILPolicy,
+    policy: Policy,
     make_env: EnvFactory,
     seeds: Sequence[int],
     aggregation: AggregationConfig | None = None,
@@ -183,7 +203,7 @@ def run_episodes_parallel(
     results: dict[int, EpisodeResult] = {}
     pool = cf.ProcessPoolExecutor(max_workers=len(parts), mp_context=mp.get_context("spawn"))
     try:
-        futures = {pool.submit(_worker, (policy.init_kwargs, cpu_state), make_env, p.tolist(), aggregation, max_steps,
+        futures = {pool.submit(_worker, (type(policy), policy.init_kwargs, cpu_state), make_env, p.tolist(), aggregation, max_steps,
                                max(deadline - time.monotonic(), 1.0)): p.tolist() for p in parts}
         for fut, part in futures.items():
             try:

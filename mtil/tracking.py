@@ -9,9 +9,12 @@ from __future__ import annotations
 import os
 from typing import Literal
 
+import lightning as L
 from lightning.pytorch.loggers import MLFlowLogger
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+# key of the checkpoint entry that records the MLflow run which wrote it ({run_id, experiment_id, tracking_uri})
+CKPT_RUN_KEY = "mtil_mlflow"
 
 
 def resolve_tracking_uri(explicit: str | None = None) -> str:
@@ -22,6 +25,11 @@ def resolve_tracking_uri(explicit: str | None = None) -> str:
     if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
         uri = prefix + os.path.abspath(uri[len(prefix):])
     return uri
+
+
+def mlflow_logger(trainer: L.Trainer) -> MLFlowLogger | None:
+    """The trainer's MLflow logger, if it has one."""
+    return next((lg for lg in trainer.loggers if isinstance(lg, MLFlowLogger)), None)
 
 
 class MTILMLFlowLogger(MLFlowLogger):

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from datamodules.act import ACTDataModule, generate_act_episodes
-from datamodules.base import EpisodeDataModule
-from datamodules.batch import ACTION, OBS
+from datamodules.act import ACTDataModule
+from datamodules.generate import generate_act_episodes
+from datamodules.episodes import EpisodeDataModule
+from mtil.batch import ACTION, OBS
 
 pytestmark = pytest.mark.sim
 
@@ -113,7 +114,7 @@ def test_cached_frozen_features_match_live_frames(tmp_path):
     assert len(list((tmp_path / "feature_cache").glob("*/episode_*.npy"))) == 3
     with torch.no_grad():
         a, _ = m.policy(live[OBS])
-        b, _ = m.policy(cached[OBS])
+        b, _ = m.policy(cached[OBS], cached=["top"])  # a named option, not a guess from the shape
     assert (a - b).abs().max() < 5e-3  # fp16 storage of the features
     with pytest.raises(ValueError, match="frozen"):
         m2 = MTILModule(dm.obs_spec, dm.action_dim, chunk_size=4, backbone=BackboneConfig(d_model=16, n_layers=1, d_state=8, headdim=8))

@@ -84,7 +84,7 @@ def episodes_config(workdir: Path, data_dir: str) -> Path:
     cfg = {
         "trainer": {"max_epochs": 1, "enable_progress_bar": False, "enable_model_summary": False},
         "checkpoint": {"root_dir": "checkpoints/episodes"},
-        "data": {"class_path": "datamodules.base.EpisodeDataModule", "init_args": {"data_dir": data_dir, "batch_size": 2}},
+        "data": {"class_path": "datamodules.episodes.EpisodeDataModule", "init_args": {"data_dir": data_dir, "batch_size": 2}},
         "model": {"chunk_size": 4, "backbone": {"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8}},
     }
     path = workdir / "episodes.yaml"
@@ -148,7 +148,7 @@ def test_every_config_instantiates(workdir, config):
         main(["export-shards", "--config", str(REPO / "conf" / "memory.yaml"), "--out", "data/shards/memory_cue",
               "--data.init_args.num_episodes", "6"])
     if config.startswith("libero_"):  # LIBERO's files cannot be downloaded here: two small ones in its layout
-        from datamodules.libero import write_libero_file
+        from libero_files import write_libero_file
 
         suite = "libero_10" if config == "libero_long.yaml" else config.removesuffix(".yaml")
         for task in ("TASK_A", "TASK_B"):

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from conftest import REPO, mlflow_client
-from datamodules.batch import INDEX, OBS
-from datamodules.libero import LiberoDataModule, write_libero_file
+from mtil.batch import INDEX, OBS
+from datamodules.libero import LiberoDataModule
+from libero_files import write_libero_file
 from mtil.cli import cli_main
 from mtil.envs.libero_env import quat2axisangle
 from mtil.envs.remote import RemoteEnvFactory

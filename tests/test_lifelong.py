@@ -10,7 +10,9 @@ import torch
 import yaml
 
 from conftest import REPO, mlflow_client
-from mtil.lifelong import EWC, kept_curve, lifelong_metrics, main as lifelong_main
+from mtil.lifelong.ewc import EWC
+from mtil.lifelong.metrics import kept_curve, lifelong_metrics
+from mtil.verbs.lifelong import main as lifelong_main
 
 
 def test_metrics_equal_libero_definitions_by_hand():
@@ -33,7 +35,7 @@ def test_metrics_equal_libero_definitions_by_hand():
 def test_ewc_penalty_is_zero_at_the_anchor_and_grows_with_fisher_weighted_distance():
     from mtil.module import MTILModule
     from mtil.nn.backbone import BackboneConfig
-    from datamodules.batch import pad_trajectories
+    from mtil.batch import pad_trajectories
 
     module = MTILModule({"s": [3]}, 2, chunk_size=2, backbone=BackboneConfig(d_model=8, n_layers=1, d_state=4, headdim=4))
     batch = pad_trajectories([{"obs": {"s": torch.randn(5, 3)}, "action": torch.randn(5, 2), "index": 0}])

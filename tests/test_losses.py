@@ -1,6 +1,6 @@
 import torch
 
-from datamodules.batch import ACTION, LENGTH, OBS, pad_trajectories
+from mtil.batch import ACTION, LENGTH, OBS, pad_trajectories
 from mtil.losses import chunk_targets, masked_chunk_loss
 from mtil.nn import BackboneConfig, EncoderConfig
 from mtil.policy import MTILPolicy

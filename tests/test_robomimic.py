@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from datamodules.batch import ACTION, OBS
-from datamodules.robomimic import RobomimicDataModule, generate_robomimic
+from mtil.batch import ACTION, OBS
+from datamodules.generate import generate_robomimic
+from datamodules.robomimic import RobomimicDataModule
 
 pytestmark = pytest.mark.sim
 

@@ -14,7 +14,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from conftest import REPO, mlflow_client, tiny_fit_args
-from datamodules.batch import ACTION, INDEX, LENGTH, OBS
+from mtil.batch import ACTION, INDEX, LENGTH, OBS
 from datamodules.memory import MemoryDataModule
 from datamodules.shards import ShardDataModule, ShardStream, assign_shards, export_shards
 from mtil.cli import cli_main, main

@@ -8,6 +8,8 @@ is what lets right-padded batches train without masking inside the model.
 
 from __future__ import annotations
 
+import warnings
+
 import math
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
@@ -31,7 +33,8 @@ class BackboneConfig:
         mlp_ratio: hidden width of the per-block MLP as a multiple of d_model; 0 leaves the MLP out (Mamba-2 style).
         dropout: dropout inside the blocks.
     Mamba-2 (defaults from upstream Mamba-2):
-        d_state, headdim, expand, d_conv, chunk_size, ngroups: see ``Mamba2``.
+        d_state, headdim, expand, d_conv, block_len, ngroups: see ``Mamba2``.
+        chunk_size: deprecated name of ``block_len`` (older configs and checkpoints); use ``block_len``.
         kernel: ``auto`` uses mamba_ssm's Triton kernels on CUDA when importable; ``torch`` forces the PyTorch scan.
     Transformer:
         n_heads: attention heads.
@@ -46,12 +49,17 @@ class BackboneConfig:
     headdim: int = 32
     expand: int = 2
     d_conv: int = 4
-    chunk_size: int = 64
+    block_len: int = 64
     ngroups: int = 1
     kernel: Kernel = "auto"
     n_heads: int = 4
+    chunk_size: int | None = None
 
     def __post_init__(self) -> None:
+        if self.chunk_size is not None:
+            warnings.warn("BackboneConfig: 'chunk_size' is now 'block_len' (the SSD block length; the action chunk "
+                          "is the model's chunk_size); the old key still works", DeprecationWarning, stacklevel=3)
+            self.block_len, self.chunk_size = self.chunk_size, None
         if self.d_model < 1 or self.n_layers < 1:
             raise ValueError(f"BackboneConfig: d_model={self.d_model} and n_layers={self.n_layers} must be >= 1")
         if self.kind == "transformer" and self.d_model % self.n_heads:
@@ -100,7 +108,7 @@ class MambaBlock(nn.Module):
         self.norm = RMSNorm(cfg.d_model)
         self.mixer = Mamba2(
             cfg.d_model, d_state=cfg.d_state, headdim=cfg.headdim, expand=cfg.expand, d_conv=cfg.d_conv,
-            chunk_size=cfg.chunk_size, ngroups=cfg.ngroups, kernel=cfg.kernel,
+            block_len=cfg.block_len, ngroups=cfg.ngroups, kernel=cfg.kernel,
         )
         self.drop = nn.Dropout(cfg.dropout)
         self.mlp = MLP(cfg.d_model, cfg.mlp_ratio, cfg.dropout) if cfg.mlp_ratio > 0 else None

@@ -10,6 +10,7 @@ the batch above; with checkpointing that drops to one chunk's worth (~1.3 GB for
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -189,11 +190,11 @@ class ObservationEncoder(nn.Module):
             fused += cfg.image_features * len(self.image_keys)
         self.fuse = nn.Sequential(nn.Linear(fused, out_dim), nn.LayerNorm(out_dim))
 
-    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+    def forward(self, obs: dict[str, Tensor], cached: Collection[str] = ()) -> Tensor:
+        """``cached``: cameras given as their frozen backbone's features (..., feature_dim) instead of frames."""
         parts = []
         if self.lowdim is not None:
             parts.append(self.lowdim(torch.cat([obs[k].float() for k in self.lowdim_keys], dim=-1)))
-        for k in self.image_keys:  # a frozen camera may come as cached backbone features (..., F)
-            cached = obs[k].ndim == 3 and obs[k].shape[-1] == self.images[k].feature_dim and self.images[k].cfg.frozen
-            parts.append(self.images[k](obs[k], cached=cached))
+        for k in self.image_keys:
+            parts.append(self.images[k](obs[k], cached=k in cached))
         return self.fuse(torch.cat(parts, dim=-1))

@@ -8,6 +8,8 @@ projection. The SSD scan is ``mtil.nn.ssd`` (pure PyTorch); on CUDA tensors the 
 
 from __future__ import annotations
 
+import warnings
+
 import math
 from typing import Literal, NamedTuple
 
@@ -51,7 +53,7 @@ class Mamba2(nn.Module):
         headdim: int = 32,
         expand: int = 2,
         d_conv: int = 4,
-        chunk_size: int = 64,
+        block_len: int = 64,
         ngroups: int = 1,
         dt_min: float = 0.001,
         dt_max: float = 0.1,
@@ -60,8 +62,12 @@ class Mamba2(nn.Module):
         bias: bool = False,
         conv_bias: bool = True,
         kernel: Kernel = "auto",
+        chunk_size: int | None = None,
     ) -> None:
         super().__init__()
+        if chunk_size is not None:
+            warnings.warn("Mamba2: 'chunk_size' is now 'block_len'", DeprecationWarning, stacklevel=2)
+            block_len = chunk_size
         d_inner = expand * d_model
         if d_inner % headdim:
             raise ValueError(
@@ -70,12 +76,12 @@ class Mamba2(nn.Module):
         nheads = d_inner // headdim
         if nheads % ngroups:
             raise ValueError(f"Mamba2: nheads={nheads} is not divisible by ngroups={ngroups}")
-        if d_conv < 1 or chunk_size < 1:
-            raise ValueError(f"Mamba2: d_conv={d_conv} and chunk_size={chunk_size} must be >= 1")
+        if d_conv < 1 or block_len < 1:
+            raise ValueError(f"Mamba2: d_conv={d_conv} and block_len={block_len} must be >= 1")
         if kernel == "mamba_ssm" and not HAS_MAMBA_SSM:
             raise ValueError("Mamba2: kernel='mamba_ssm' was asked for but the mamba_ssm package is not importable")
         self.d_model, self.d_state, self.headdim, self.d_conv = d_model, d_state, headdim, d_conv
-        self.d_inner, self.nheads, self.ngroups, self.chunk_size = d_inner, nheads, ngroups, chunk_size
+        self.d_inner, self.nheads, self.ngroups, self.block_len = d_inner, nheads, ngroups, block_len
         self.conv_dim = d_inner + 2 * ngroups * d_state
         self.kernel = kernel
 
@@ -157,13 +163,13 @@ class Mamba2(nn.Module):
         xh, b, c, dt, a = self._ssm_inputs(xbc, dt)  # (B, L, H, P), (B, L, G, N) x2, (B, L, H), (H,)
         if self._use_fused(x):
             y, ssm_state = mamba_chunk_scan_combined(
-                xh.contiguous(), dt.to(xh.dtype).contiguous(), a, b.contiguous(), c.contiguous(), self.chunk_size,
+                xh.contiguous(), dt.to(xh.dtype).contiguous(), a, b.contiguous(), c.contiguous(), self.block_len,
                 initial_states=state.ssm.contiguous(), return_final_states=True,
             )
             ssm_state = ssm_state.float()
         else:
             y, ssm_state = ssd_chunked(
-                xh * dt[..., None].to(xh.dtype), a * dt, b, c, self.chunk_size, state.ssm
+                xh * dt[..., None].to(xh.dtype), a * dt, b, c, self.block_len, state.ssm
             )
         y = y + xh * self.D[:, None].to(y.dtype)  # (B, L, H, P)
         y = self.norm(y.flatten(-2), z)

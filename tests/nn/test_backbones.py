@@ -10,7 +10,7 @@ TOL = 1e-4
 
 
 def make(kind: str, **kw):
-    cfg = BackboneConfig(kind=kind, d_model=32, n_layers=2, d_state=8, headdim=8, chunk_size=8, n_heads=4, **kw)
+    cfg = BackboneConfig(kind=kind, d_model=32, n_layers=2, d_state=8, headdim=8, block_len=8, n_heads=4, **kw)
     return build_backbone(cfg).eval()
 
 

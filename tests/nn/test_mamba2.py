@@ -7,9 +7,9 @@ from mtil.nn.ssd import ssd_chunked, ssd_sequential
 TOL = 1e-4
 
 SHAPES = [
-    # batch, length, d_model, d_state, headdim, chunk_size, ngroups
+    # batch, length, d_model, d_state, headdim, block_len, ngroups
     (1, 64, 32, 16, 8, 16, 1),
-    (3, 45, 32, 16, 8, 16, 1),  # L not a multiple of chunk_size
+    (3, 45, 32, 16, 8, 16, 1),  # L not a multiple of block_len
     (2, 7, 48, 8, 16, 64, 1),  # L shorter than one chunk
     (2, 100, 64, 32, 32, 32, 2),  # two groups
     (4, 33, 16, 4, 4, 8, 1),
@@ -31,7 +31,7 @@ def random_state(m: Mamba2, batch: int):
 
 @pytest.mark.parametrize("b,l,d,n,p,cs,g", SHAPES)
 def test_forward_equals_step_recurrence(b, l, d, n, p, cs, g):
-    m = Mamba2(d, d_state=n, headdim=p, chunk_size=cs, ngroups=g)
+    m = Mamba2(d, d_state=n, headdim=p, block_len=cs, ngroups=g)
     x = torch.randn(b, l, d)
     s0 = random_state(m, b)
     with torch.no_grad():
@@ -63,7 +63,7 @@ def test_long_sequence_strong_decay_is_finite():
 
 
 def test_split_sequence_carrying_state_equals_one_pass():
-    m = Mamba2(32, d_state=16, headdim=8, chunk_size=16)
+    m = Mamba2(32, d_state=16, headdim=8, block_len=16)
     x = torch.randn(2, 70, 32)
     with torch.no_grad():
         y, s = m(x)
@@ -74,7 +74,7 @@ def test_split_sequence_carrying_state_equals_one_pass():
 
 
 def test_every_parameter_gets_gradient_and_gradient_flows_through_time():
-    m = Mamba2(32, d_state=16, headdim=8, chunk_size=16)
+    m = Mamba2(32, d_state=16, headdim=8, block_len=16)
     x = torch.randn(2, 40, 32, requires_grad=True)
     y, _ = m(x)
     y[:, -1].square().sum().backward()
@@ -123,7 +123,7 @@ def test_forcing_mamba_ssm_without_it_is_an_error():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_paths_agree_with_reference():
-    m = Mamba2(64, d_state=32, headdim=16, chunk_size=32).cuda()
+    m = Mamba2(64, d_state=32, headdim=16, block_len=32).cuda()
     x = torch.randn(2, 100, 64, device="cuda")
     s0 = random_state(m, 2)
     with torch.no_grad():

@@ -7,25 +7,23 @@ confidence interval, writes it as JSON (``--output``), and logs it to MLflow as 
 
 from __future__ import annotations
 
-import argparse
-import importlib
 import json
 import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Optional
 
-import numpy as np
 import yaml
 
+from datamodules.base import instantiate
+from mtil.checkpoints import load_checkpoint, resolve_ckpt_path
 from mtil.files import write_json
-from mtil.rollout import AggregationConfig, run_episodes_parallel, summarize
-
-
-def episode_seeds(seed: int, episodes: int) -> list[int]:
-    """Evaluation seeds drawn from ``seed``: disjoint in practice from the small seeds demonstrations use."""
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(episodes, dtype=np.uint32)]
+from mtil.module import MTILModule
+from mtil.rollout import AggregationConfig, episode_seeds, run_episodes_parallel, summarize
+from mtil.tracking import CKPT_RUN_KEY, resolve_tracking_uri
+from mtil.verbs.config import namespace_spec, verb_config
+from mtil.video import write_video
 
 
 def parse_sets(pairs: list[str]) -> dict[str, Any]:
@@ -38,45 +36,55 @@ def parse_sets(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
-def data_module_from_checkpoint(ckpt: dict[str, Any], path: str, overrides: dict[str, Any]) -> Any:
+def arguments(parser: Any) -> None:
+    parser.add_argument("--ckpt_path", type=str, default=None, help="checkpoint file, 'last', or an MLflow run id")
+    parser.add_argument("--checkpoint_root", type=str, default="checkpoints", help="where 'last' and run ids are looked up")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0, help="seed from which the episode seeds are drawn")
+    parser.add_argument("--output", type=str, default=None, help="write the summary as JSON here")
+    parser.add_argument("--aggregation", type=Literal["temporal", "chunk"], default="temporal")
+    parser.add_argument("--m", type=float, default=0.01, help="temporal ensembling weight exp(-m*i)")
+    parser.add_argument("--query_every", type=Optional[int], default=None, help="chunk mode: steps between queries (default K)")
+    parser.add_argument("--max_steps", type=Optional[int], default=None)
+    parser.add_argument("--num_workers", type=int, default=0)
+    parser.add_argument("--timeout_s", type=float, default=3600.0)
+    parser.add_argument("--video", type=bool, default=False, help="record the first episode")
+    parser.add_argument("--no_mlflow", type=bool, default=False, help="do not log to MLflow")
+
+
+def split_argv(argv: list[str]) -> tuple[list[str], list[str], str | None, str]:
+    """(the arguments without ``--set`` pairs, those pairs, --ckpt_path, --checkpoint_root); bare ``--video`` and
+    ``--no_mlflow`` flags become ``true``."""
+    rest, sets, ckpt, root = [], [], None, "checkpoints"
+    it = iter(argv)
+    for a in it:
+        if a == "--set":
+            sets.append(next(it, ""))
+            continue
+        if a in ("--video", "--no_mlflow"):
+            rest += [a, "true"]
+            continue
+        rest.append(a)
+        if a in ("--ckpt_path", "--checkpoint_root"):
+            value = next(it, "")
+            rest.append(value)
+            ckpt, root = (value, root) if a == "--ckpt_path" else (ckpt, value)
+    return rest, sets, ckpt, root
+
+
+def data_section(ckpt: dict[str, Any], path: str) -> dict[str, Any]:
+    """The data module recorded in a checkpoint as a ``{class_path, init_args}`` config section."""
     hp = dict(ckpt.get("datamodule_hyper_parameters") or {})
     class_path = hp.pop("_class_path", None)
     hp.pop("_instantiator", None)
     if not class_path:
         raise SystemExit(f"error: {path} records no data module; it was not trained through `python -m mtil fit`")
-    module, _, name = class_path.rpartition(".")
-    cls = getattr(importlib.import_module(module), name)
-    unknown = sorted(set(overrides) - set(hp))
-    if unknown:
-        raise SystemExit(f"error: --set {unknown}: not arguments of {class_path} (known: {sorted(hp)})")
-    return cls(**{**hp, **overrides})
+    return {"class_path": class_path, "init_args": hp}
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m mtil evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ckpt_path", required=True, help="checkpoint file, 'last', or an MLflow run id")
-    p.add_argument("--checkpoint_root", default="checkpoints", help="where 'last' and run ids are looked up")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=0, help="seed from which the episode seeds are drawn")
-    p.add_argument("--output", help="write the summary as JSON here")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a data-module argument")
-    p.add_argument("--aggregation", choices=["temporal", "chunk"], default="temporal")
-    p.add_argument("--m", type=float, default=0.01, help="temporal ensembling weight exp(-m*i)")
-    p.add_argument("--query_every", type=int, default=None, help="chunk mode: steps between queries (default K)")
-    p.add_argument("--max_steps", type=int, default=None)
-    p.add_argument("--num_workers", type=int, default=0)
-    p.add_argument("--timeout_s", type=float, default=3600.0)
-    p.add_argument("--video", action="store_true", help="record the first episode")
-    p.add_argument("--no_mlflow", action="store_true", help="do not log to MLflow")
-    return p
-
-
-def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: argparse.Namespace, video: Path | None) -> str | None:
+def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, video: Path | None) -> str | None:
     """A child run of the training run (or a run in ``mtil_evaluate``) holding the summary."""
     import mlflow
-
-    from callbacks.checkpointing import CKPT_RUN_KEY
-    from mtil.tracking import resolve_tracking_uri
 
     info = ckpt.get(CKPT_RUN_KEY) or {}
     uri = os.environ.get("MLFLOW_TRACKING_URI") or info.get("tracking_uri") or resolve_tracking_uri()
@@ -116,16 +124,21 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: argparse.
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = build_parser().parse_args(argv)
-    from mtil.checkpoints import load_checkpoint, resolve_ckpt_path
-    from mtil.module import MTILModule
-    from mtil.video import write_video
-
-    path = resolve_ckpt_path(args.ckpt_path, args.checkpoint_root)
-    args.ckpt_path = str(path)
-    ckpt = load_checkpoint(path)
-    overrides = parse_sets(args.set)
-    dm = data_module_from_checkpoint(ckpt, str(path), overrides)
+    rest, set_pairs, ckpt_arg, root = split_argv(list(argv or []))
+    overrides = parse_sets(set_pairs)
+    ckpt, data = None, []
+    if ckpt_arg and "--print_config" not in rest:
+        path = resolve_ckpt_path(ckpt_arg, root)
+        ckpt = load_checkpoint(path)
+        # the checkpoint's data module first; a --config, --data.* or --set given here overrides it
+        data = ["--data", json.dumps(data_section(ckpt, str(path)), default=str)]
+        rest[rest.index("--ckpt_path") + 1] = str(path)
+    sets = [x for k, v in overrides.items() for x in (f"--data.init_args.{k}", json.dumps(v))]
+    _, args = verb_config("evaluate", [*data, *rest, *sets], arguments)
+    if ckpt is None:
+        raise SystemExit("error: python -m mtil evaluate: --ckpt_path is required (a file, 'last' or an MLflow run id)")
+    path = Path(args.ckpt_path)
+    dm = instantiate(namespace_spec(args.data), "data")
     factory = dm.env_factory()
     if factory is None:
         raise SystemExit(f"error: {type(dm).__name__} (from {path}) has no simulator to evaluate in")

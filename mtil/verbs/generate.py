@@ -36,14 +36,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
     if args.benchmark == "act":
-        from datamodules.act import generate_act_episodes
+        from datamodules.generate import generate_act_episodes
 
         stats = generate_act_episodes(args.task, args.episodes, args.out, args.cameras, args.height, args.width,
                                       args.compression, env_state=not args.no_env_state, seed=args.seed)
         print(json.dumps(stats, indent=1))
         return stats
     if args.benchmark == "robomimic":
-        from datamodules.robomimic import generate_robomimic
+        from datamodules.generate import generate_robomimic
 
         stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed)
         print(json.dumps(stats, indent=1))

@@ -1,0 +1,205 @@
+"""Scripted demonstrations written in the dataset layouts users already have: ACT's episode files, Robomimic
+HDF5 files, and the memory tasks' episode files. The scripted experts live with their simulators in
+``mtil.envs``; data modules call these through their ``generate()`` hook (``prepare_data``), and
+``python -m mtil generate`` calls them directly. Every writer is atomic and resumable or all-or-nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from datamodules.episodes import episode_path, list_episodes, write_episode
+
+# per-step shapes of what ``generate_robomimic`` writes, so a config can be built before its file exists
+GENERATED_SHAPES = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,), "robot0_joint_pos": (7,),
+                    "agentview_image": (84, 84, 3), "robot0_eye_in_hand_image": (84, 84, 3)}
+OBJECT_DIM = {"Lift": 10, "PickPlaceCan": 14, "NutAssemblySquare": 14}
+ROBOMIMIC_LOWDIM = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
+MEMORY_MANIFEST = "dataset.json"
+
+
+# ---------------------------------------------------------------------------------------------------- memory
+def generate_memory(out: str | Path, env_kwargs: Mapping[str, Any], episodes: int, gen_seed: int = 0) -> int:
+    """The missing ones of ``episodes`` expert demonstrations of a memory task (episode i: seed ``gen_seed + i``).
+    Refuses a directory made with other task settings (its ``dataset.json``). Returns how many were written."""
+    from mtil.envs.memory import MemoryTaskEnv, run_expert
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / MEMORY_MANIFEST
+    want = {"generator": "memory", "env": dict(env_kwargs), "gen_seed": gen_seed}
+    if manifest_path.exists():
+        have = json.loads(manifest_path.read_text())
+        if have != want:
+            raise ValueError(f"{manifest_path}: this directory holds demonstrations made with {have}, but the config asks "
+                             f"for {want}; choose another data_dir")
+    else:
+        tmp = manifest_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(want, indent=1))
+        tmp.replace(manifest_path)
+    have_files = {p.name for p in list_episodes(out)}
+    todo = [i for i in range(episodes) if episode_path(out, i).name not in have_files]
+    if not todo:
+        return 0
+    print(f"Generating {len(todo)} {env_kwargs['task']!r} demonstrations in {out} ...")
+    env = MemoryTaskEnv(**env_kwargs)
+    for i in tqdm(todo, desc=f"memory/{env_kwargs['task']}", unit="episode"):
+        obs, actions, info = run_expert(env, gen_seed + i)
+        if not info["success"]:
+            raise RuntimeError(f"memory expert failed on seed {gen_seed + i}; this is a bug")
+        write_episode(episode_path(out, i), actions, {"state": obs}, info={"seed": gen_seed + i})
+    return len(todo)
+
+
+# ------------------------------------------------------------------------------------------------------- ACT
+def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Sequence[str] = ("top",), height: int = 480,
+                          width: int = 640, compression: str | None = None, env_state: bool = True, seed: int = 0,
+                          max_attempts: int | None = None) -> dict[str, Any]:
+    """Write ``episodes`` successful scripted episodes to ``out``, continuing after those already there.
+
+    Failed replays are not written (ACT's criterion: max reward 4). Returns counts, success rate and timing.
+    """
+    from mtil.envs.aloha import AlohaEnv
+    from mtil.envs.aloha_scripted import generate_demonstration
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    existing = list_episodes(out)
+    next_seed = seed
+    for p in existing:
+        with h5py.File(p, "r") as f:
+            info = json.loads(f.attrs.get("mtil_info", "{}"))
+        next_seed = max(next_seed, int(info.get("seed", -1)) + 1)
+    todo = episodes - len(existing)
+    stats = {"task": task, "written": 0, "attempts": 0, "already_there": len(existing), "seconds": 0.0, "final_success": 0}
+    if todo <= 0:
+        return stats
+    ee_env = AlohaEnv(task, mode="ee")
+    joint_env = AlohaEnv(task, cameras=cameras, height=height, width=width)
+    max_attempts = max_attempts or 3 * todo + 10
+    t0 = time.perf_counter()
+    bar = tqdm(total=todo, desc=f"act/{task}", unit="episode")
+    index = len(existing)
+    while stats["written"] < todo and stats["attempts"] < max_attempts:
+        demo = generate_demonstration(task, next_seed, tuple(cameras), height, width, ee_env, joint_env)
+        stats["attempts"] += 1
+        if demo.success:
+            lowdim = {"qpos": demo.qpos, "qvel": demo.qvel}
+            if env_state:
+                lowdim["env_state"] = demo.env_state
+            write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
+                          info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward})
+            stats["final_success"] += int(demo.final_reward >= 4)
+            stats["written"] += 1
+            index += 1
+            bar.update(1)
+        bar.set_postfix(success=f"{stats['written'] / stats['attempts']:.0%}")
+        next_seed += 1
+    bar.close()
+    stats["seconds"] = time.perf_counter() - t0
+    stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)
+    stats["seconds_per_attempt"] = stats["seconds"] / max(stats["attempts"], 1)
+    return stats
+
+
+# ------------------------------------------------------------------------------------------------- Robomimic
+def default_env_args(task: str, images: bool) -> dict[str, Any]:
+    import robosuite
+    from robosuite.controllers import load_composite_controller_config
+
+    kwargs = {
+        "robots": ["Panda"], "controller_configs": load_composite_controller_config(robot="Panda"),
+        "control_freq": 20, "reward_shaping": False, "has_renderer": False, "has_offscreen_renderer": images,
+        "ignore_done": True, "use_object_obs": True, "use_camera_obs": images, "camera_depths": False,
+    }
+    if images:
+        kwargs.update(camera_names=["agentview", "robot0_eye_in_hand"], camera_heights=84, camera_widths=84)
+    return {"env_name": task, "type": 1, "env_kwargs": kwargs, "env_version": robosuite.__version__}
+
+
+def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool = False, seed: int = 0,
+                       val_fraction: float = 0.1, max_attempts: int | None = None) -> dict[str, Any]:
+    """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically."""
+    from mtil.envs.robosuite_env import RobosuiteEnv
+    from mtil.envs.robosuite_scripted import scripted_actions
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    env_args = default_env_args(task, images)
+    keys = [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
+    env = RobosuiteEnv(env_args, keys)
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    stats = {"task": task, "written": 0, "attempts": 0}
+    t0 = time.perf_counter()
+    max_attempts = max_attempts or 2 * episodes + 10
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            bar = tqdm(total=episodes, desc=f"robomimic/{task}", unit="episode")
+            total = 0
+            while stats["written"] < episodes and stats["attempts"] < max_attempts:
+                s = seed + stats["attempts"]
+                stats["attempts"] += 1
+                obs, _ = env.reset(seed=s)
+                acts = scripted_actions(env.raw)
+                rec = {k: [] for k in keys}
+                nxt = {k: [] for k in keys}
+                states, actions, rewards, success = [], [], [], False
+                for _ in range(env.horizon):
+                    states.append(env.sim.get_state().flatten())
+                    a = next(acts)
+                    for k in keys:
+                        rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
+                    obs, r, term, trunc, info = env.step(a)
+                    for k in keys:
+                        nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
+                    actions.append(a)
+                    rewards.append(r)
+                    if term or trunc:
+                        success = info["success"]
+                        break
+                if not success:
+                    continue
+                g = data.create_group(f"demo_{stats['written']}")
+                g.attrs["num_samples"] = len(actions)
+                g.attrs["seed"] = s
+                g.create_dataset("actions", data=np.asarray(actions, np.float64))
+                g.create_dataset("states", data=np.asarray(states))
+                g.create_dataset("rewards", data=np.asarray(rewards))
+                dones = np.zeros(len(actions), np.int64)
+                dones[-1] = 1
+                g.create_dataset("dones", data=dones)
+                for grp, src in (("obs", rec), ("next_obs", nxt)):
+                    for k in keys:
+                        g.create_dataset(f"{grp}/{k}", data=np.asarray(src[k]))
+                total += len(actions)
+                stats["written"] += 1
+                bar.update(1)
+            bar.close()
+            data.attrs["total"] = total
+            data.attrs["env_args"] = json.dumps(env_args)
+            names = [f"demo_{i}" for i in range(stats["written"])]
+            n_val = max(int(round(len(names) * val_fraction)), 1) if len(names) > 1 else 0
+            rng = np.random.default_rng(seed)
+            val = sorted(rng.choice(len(names), n_val, replace=False).tolist()) if n_val else []
+            mask = f.create_group("mask")
+            mask.create_dataset("valid", data=np.array([names[i] for i in val], dtype="S"))
+            mask.create_dataset("train", data=np.array([n for i, n in enumerate(names) if i not in val], dtype="S"))
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+        env.close()
+    stats["seconds"] = time.perf_counter() - t0
+    stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)
+    stats["seconds_per_attempt"] = stats["seconds"] / max(stats["attempts"], 1)
+    return stats

@@ -1,0 +1,52 @@
+"""Online elastic weight consolidation for the lifelong protocol."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from lightning.fabric.utilities.apply_func import move_data_to_device
+from torch import Tensor, nn
+
+class EWC:
+    """Online elastic weight consolidation (Kirkpatrick et al. 2017; Schwarz et al. 2018, as LIBERO uses it).
+
+    After each task: F ← γ F + F_task (diagonal empirical Fisher: mean squared gradient of the training loss
+    over ``fisher_batches`` batches) and θ* ← θ. While learning later tasks the loss gains
+    (λ / 2) Σ_i F_i (θ_i − θ*_i)².
+    """
+
+    def __init__(self, strength: float, gamma: float = 1.0) -> None:
+        self.strength, self.gamma = strength, gamma
+        self.fisher: dict[str, Tensor] = {}
+        self.anchor: dict[str, Tensor] = {}
+
+    def consolidate(self, module: Any, batches: Sequence[dict[str, Any]]) -> None:
+        named = {n: p for n, p in module.policy.named_parameters() if p.requires_grad}
+        fisher = {n: torch.zeros_like(p) for n, p in named.items()}
+        was_training = module.training
+        module.train()
+        device = next(module.parameters()).device
+        for batch in batches:
+            batch = move_data_to_device(batch, device)
+            module.zero_grad(set_to_none=True)
+            loss, *_ = module.model_step(batch)
+            loss.backward()
+            for n, p in named.items():
+                if p.grad is not None:
+                    fisher[n] += p.grad.detach() ** 2 / len(batches)
+        module.zero_grad(set_to_none=True)
+        module.train(was_training)
+        for n, f in fisher.items():
+            self.fisher[n] = self.gamma * self.fisher[n] + f if n in self.fisher else f
+            self.anchor[n] = named[n].detach().clone()
+
+    def penalty(self, policy: nn.Module) -> Tensor:
+        terms = [(self.fisher[n] * (p - self.anchor[n]) ** 2).sum() for n, p in policy.named_parameters() if n in self.fisher]
+        if not terms:
+            return torch.zeros(())
+        return 0.5 * self.strength * torch.stack(terms).sum()
+
+    def __call__(self, policy: nn.Module) -> Tensor:
+        return self.penalty(policy)

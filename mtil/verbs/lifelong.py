@@ -1,0 +1,37 @@
+"""``python -m mtil lifelong``: LIBERO's lifelong protocol (``mtil.lifelong.protocol``) from a config.
+
+    python -m mtil lifelong --config conf/libero_long.yaml [--lifelong.strategy sequential] [--trainer.max_epochs 50]
+
+The config is a ``fit`` config whose data module serves a task sequence (``LiberoDataModule``,
+``MultiTaskDataModule``) plus a ``lifelong:`` section (``LifelongConfig``; ``--lifelong.KEY VALUE`` overrides
+it). It is parsed by the same parser as ``fit``; every task's trainer and module are built from it.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import lightning as L
+
+from mtil.lifelong.config import LifelongConfig
+from mtil.lifelong.protocol import run
+from mtil.verbs.config import cli_main, expand_base_configs, verb_config
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return {}
+    argv = expand_base_configs(argv)
+    _, parsed = verb_config("lifelong", argv)  # validates everything (and --print_config) before any work
+    cfg = LifelongConfig(**vars(parsed.lifelong))
+    probe = cli_main([*argv, "--trainer.logger", "false"], run=False)
+
+    def build_fit(stage: int, run_name: str, tags: str, exp_name: str) -> tuple[L.Trainer, Any]:
+        cli = cli_main([*argv, "--trainer.logger.init_args.run_name", run_name, "--trainer.logger.init_args.tags", tags,
+                        "--trainer.logger.init_args.experiment_name", exp_name], run=False)
+        return cli.trainer, cli.model
+
+    return run(cfg, probe.datamodule, build_fit)
