@@ -191,6 +191,8 @@ class MTILModule(PolicyModule):
     ) -> None:
         # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters
         backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
+        if backbone.chunk_size is not None:  # unpickled from a checkpoint written before block_len (no __post_init__)
+            backbone = BackboneConfig(**vars(backbone))
         encoder = EncoderConfig(**encoder) if isinstance(encoder, dict) else encoder
         policy = MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder)
         super().__init__(policy, loss, chunk_padding, lr, weight_decay, betas, warmup_steps, schedule_steps, min_lr_ratio,
