@@ -168,7 +168,8 @@ class MTILModule(PolicyModule):
     Args:
         obs_spec, action_dim: linked from the data module (``data.obs_spec``, ``data.action_dim``).
         chunk_size, history, backbone, encoder: the policy (see ``MTILPolicy``).
-        Other arguments: see ``PolicyModule``.
+        training: ``PolicyModule``'s arguments (loss, chunk_padding, lr, weight_decay, betas, warmup_steps,
+            schedule_steps, min_lr_ratio, cached_features).
     """
 
     def __init__(
@@ -179,22 +180,13 @@ class MTILModule(PolicyModule):
         history: str = "full",
         backbone: BackboneConfig = BackboneConfig(),  # noqa: B008 - a frozen-by-convention config, never mutated
         encoder: EncoderConfig = EncoderConfig(),  # noqa: B008
-        loss: Literal["mse", "l1"] = "mse",
-        chunk_padding: ChunkPadding = "repeat_last",
-        lr: float = 3e-4,
-        weight_decay: float = 0.01,
-        betas: tuple[float, float] = (0.9, 0.95),
-        warmup_steps: int = 100,
-        schedule_steps: int | None = None,
-        min_lr_ratio: float = 0.1,
-        cached_features: list[str] | None = None,
+        **training: Any,
     ) -> None:
         # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters
         backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
         if backbone.chunk_size is not None:  # unpickled from a checkpoint written before block_len (no __post_init__)
             backbone = BackboneConfig(**vars(backbone))
         encoder = EncoderConfig(**encoder) if isinstance(encoder, dict) else encoder
-        policy = MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder)
-        super().__init__(policy, loss, chunk_padding, lr, weight_decay, betas, warmup_steps, schedule_steps, min_lr_ratio,
-                         cached_features)
+        # the training arguments (loss, lr, ...) are PolicyModule's; the CLI reads them through **training
+        super().__init__(MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder), **training)
         self.save_hyperparameters()
