@@ -155,14 +155,12 @@ class TrajectoryDataModule(L.LightningDataModule):
         return None
 
     # ----------------------------------------------------------------------------------------- what the data is
-    def default_obs_keys(self, shapes: Mapping[str, tuple[int, ...]]) -> list[str]:
-        return sorted(k for k, s in shapes.items() if not is_camera(s))
-
     @property
     def obs_keys(self) -> list[str]:
+        """The configured keys, else every stored vector (no camera), sorted."""
         if self.obs_keys_arg is not None:
             return list(self.obs_keys_arg)
-        return self.default_obs_keys(self.stored_shapes()[0])
+        return sorted(k for k, s in self.stored_shapes()[0].items() if not is_camera(s))
 
     def describe_source(self) -> str:
         return type(self).__name__

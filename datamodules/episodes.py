@@ -197,17 +197,23 @@ class EpisodeDataModule(TrajectoryDataModule):
     def __init__(self, data_dir: str = "data/episodes", lowdim_keys: list[str] | None = None, cameras: list[str] | None = None,
                  image_size: tuple[int, int] | None = None, batch_size: int = 8, val_fraction: float = 0.1,
                  split_seed: int = 0, num_workers: int = 0, bucket: bool = True) -> None:
-        super().__init__(None, image_size, batch_size, val_fraction, split_seed, num_workers, bucket)
+        super().__init__(lowdim_keys, image_size, batch_size, val_fraction, split_seed, num_workers, bucket)
         self.data_dir = Path(data_dir)
-        self.lowdim_keys_arg, self.camera_args = lowdim_keys, list(cameras or [])
+        self.camera_args = list(cameras or [])
+        self._file_spec: tuple[dict[str, tuple[int, ...]], int] | None = None
 
-    def file_spec(self) -> tuple[dict[str, tuple[int, ...]], int]:
-        """(per-step shapes: low-dim (D,), cameras (H, W, 3); action dim) as the files on disk say."""
+    def files(self) -> list[Path]:
         files = list_episodes(self.data_dir)
         if not files:
             raise FileNotFoundError(f"no episode_*.hdf5 files in {str(self.data_dir)!r}")
-        lowdim, images, action_dim = episode_keys(files[0])
-        return {**lowdim, **images}, action_dim
+        return files
+
+    def file_spec(self) -> tuple[dict[str, tuple[int, ...]], int]:
+        """(per-step shapes: low-dim (D,), cameras (H, W, 3); action dim) as the first file says, read once."""
+        if self._file_spec is None:
+            lowdim, images, action_dim = episode_keys(self.files()[0])
+            self._file_spec = {**lowdim, **images}, action_dim
+        return self._file_spec
 
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         return self.file_spec()
@@ -217,8 +223,7 @@ class EpisodeDataModule(TrajectoryDataModule):
 
     @property
     def lowdim_keys(self) -> list[str]:
-        shapes, _ = self.stored_shapes()
-        return list(self.lowdim_keys_arg) if self.lowdim_keys_arg is not None else sorted(k for k, s in shapes.items() if not is_camera(s))
+        return super().obs_keys  # the configured ones, else every stored vector
 
     @property
     def obs_keys(self) -> list[str]:
@@ -235,10 +240,7 @@ class EpisodeDataModule(TrajectoryDataModule):
         return super().obs_spec
 
     def trajectory_ids(self) -> list[Path]:
-        files = list_episodes(self.data_dir)
-        if not files:
-            raise FileNotFoundError(f"no episode_*.hdf5 files in {str(self.data_dir)!r}")
-        return files
+        return self.files()
 
     def make_dataset(self, ids: list[Path], train: bool) -> EpisodeDataset:
         return EpisodeDataset(ids, self.lowdim_keys, self.camera_args, self.action_dim, self.image_size)

@@ -2,7 +2,7 @@
 
 ``PolicyModule`` owns the loss, the optimiser, the metrics and the logging for any policy with the interface of
 ``mtil.policy.MTILPolicy`` (``forward(obs) -> ((B, L, K, A) normalised chunks, state)``, ``normalizer``,
-``chunk_size``, ``step``); ``MTILModule`` is that module with an ``MTILPolicy`` built from its arguments (what the
+``chunk_size``, ``action_dim``, ``step``); ``MTILModule`` is that module with an ``MTILPolicy`` built from its arguments (what the
 configs name). Each batch is the policy's parallel pass over B full trajectories; chunk targets are built per step
 and the loss averages over valid (step, chunk offset) pairs only.
 """
@@ -184,8 +184,6 @@ class MTILModule(PolicyModule):
     ) -> None:
         # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters
         backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
-        if backbone.chunk_size is not None:  # unpickled from a checkpoint written before block_len (no __post_init__)
-            backbone = BackboneConfig(**vars(backbone))
         encoder = EncoderConfig(**encoder) if isinstance(encoder, dict) else encoder
         # the training arguments (loss, lr, ...) are PolicyModule's; the CLI reads them through **training
         super().__init__(MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder), **training)

@@ -99,9 +99,6 @@ class MTILPolicy(nn.Module):
             chunks: (B, L, K, A) predicted action chunks in *normalised* action units (what the loss compares);
             the backbone state after the last step.
         """
-        bad = [k for k in cached if k not in self.encoder.images or not self.encoder.images[k].cfg.frozen]
-        if bad:
-            raise ValueError(f"MTILPolicy: cached features need a frozen image encoder (encoder.frozen: true); not for {bad}")
         self.check_obs(obs, lead_dims=2, cached=cached)
         x = self.encode(obs, cached)  # (B, L, d_model)
         h, state = self.backbone(x, state)  # (B, L, d_model)

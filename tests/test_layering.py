@@ -8,6 +8,7 @@ datamodules/ and callbacks/ share a layer and never import each other; mtil/nn n
 from __future__ import annotations
 
 import ast
+import pickle
 from pathlib import Path
 
 import pytest
@@ -157,3 +158,8 @@ def test_old_ssd_chunk_size_key_still_loads_with_a_deprecation_message():
     with pytest.warns(DeprecationWarning, match="block_len"):
         cfg = BackboneConfig(d_model=16, d_state=8, headdim=8, chunk_size=24)
     assert cfg.block_len == 24 and cfg.chunk_size is None
+    old = BackboneConfig(d_model=16, d_state=8, headdim=8)  # as pickled in a checkpoint written before the rename
+    del old.__dict__["block_len"]
+    old.__dict__["chunk_size"] = 24
+    loaded = pickle.loads(pickle.dumps(old))
+    assert loaded.block_len == 24 and loaded.chunk_size is None

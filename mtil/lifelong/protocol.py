@@ -66,8 +66,8 @@ class SuccessCurve(L.Callback):
             self._evaluate(pl_module, e)
 
 
-# (trainer, module) for one task's fit: stage, run name, MLflow tags (JSON), experiment name -> ...
-BuildFit = Callable[[int, str, str, str], tuple[L.Trainer, Any]]
+# one task's (trainer, module) from its MLflow run name, run tags (JSON) and experiment name
+BuildFit = Callable[[str, str, str], tuple[L.Trainer, Any]]
 
 
 def run(cfg: LifelongConfig, dm0: Any, build_fit: BuildFit, exp_name: str = "lifelong") -> dict[str, Any]:
@@ -102,7 +102,7 @@ def run(cfg: LifelongConfig, dm0: Any, build_fit: BuildFit, exp_name: str = "lif
         for stage, task in enumerate(order):
             print(f"[lifelong] task {stage + 1}/{K}: {names[stage]} ({cfg.strategy})", flush=True)
             tags = json.dumps({"mlflow.parentRunId": parent, "mtil.lifelong_task": str(task)})
-            trainer, module = build_fit(stage, f"task{stage}-{names[stage]}"[:200], tags, exp_name)
+            trainer, module = build_fit(f"task{stage}-{names[stage]}"[:200], tags, exp_name)
             dm = dm0  # the task's config is the same: keep the splits and statistics of dm0
             dm.select_task(task)
             if state is not None:

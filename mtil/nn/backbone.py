@@ -65,6 +65,13 @@ class BackboneConfig:
         if self.kind == "transformer" and self.d_model % self.n_heads:
             raise ValueError(f"BackboneConfig: d_model={self.d_model} is not divisible by n_heads={self.n_heads}")
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickling (checkpoints) skips ``__post_init__``: a config pickled before ``block_len`` existed has the
+        block length under ``chunk_size``."""
+        if "block_len" not in state and state.get("chunk_size") is not None:
+            state = {**state, "block_len": state["chunk_size"], "chunk_size": None}
+        self.__dict__.update({"chunk_size": None, **state})
+
 
 class SequenceBackbone(nn.Module):
     """Interface shared by the backbones (and relied on by ``MTILPolicy``)."""

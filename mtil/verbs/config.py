@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import sys
 import warnings
+from argparse import ArgumentError
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -166,8 +167,10 @@ def cli_main(args: list[str] | None = None, run: bool = True, verb_arguments: Ve
     )
 
 
-def verb_config(verb: str, argv: list[str], verb_arguments: VerbArguments | None = None) -> tuple[MTILCLI, Namespace]:
-    """Parse a project verb's arguments with the Lightning verbs' parser (nothing is instantiated).
+def verb_config(verb: str, argv: list[str], verb_arguments: VerbArguments | None = None,
+                instantiate: bool = False) -> tuple[MTILCLI, Namespace]:
+    """Parse a project verb's arguments with the Lightning verbs' parser (and, with ``instantiate``, build the
+    model, data module and trainer as ``fit`` would).
 
     ``--print_config`` prints the resolved config and exits, as it does for ``fit``; a bad key or value stops
     with jsonargparse's message in one line instead of the whole usage.
@@ -177,9 +180,9 @@ def verb_config(verb: str, argv: list[str], verb_arguments: VerbArguments | None
     if show:
         argv.remove("--print_config")
     try:
-        cli = cli_main(argv, run=False, verb_arguments=verb_arguments, instantiate=False,
+        cli = cli_main(argv, run=False, verb_arguments=verb_arguments, instantiate=instantiate and not show,
                        parser_kwargs={"exit_on_error": False, "prog": f"python -m mtil {verb}"})
-    except Exception as e:  # noqa: BLE001 - jsonargparse's ArgumentError and the validation errors it wraps
+    except ArgumentError as e:  # jsonargparse's, for a bad key or value (it names them)
         raise SystemExit(f"error: python -m mtil {verb}: {e}") from e
     if show:
         print(cli.parser.dump(cli.config, skip_none=False))

@@ -48,28 +48,26 @@ def arguments(parser: Any) -> None:
     parser.add_argument("--max_steps", type=Optional[int], default=None)
     parser.add_argument("--num_workers", type=int, default=0)
     parser.add_argument("--timeout_s", type=float, default=3600.0)
-    parser.add_argument("--video", type=bool, default=False, help="record the first episode")
-    parser.add_argument("--no_mlflow", type=bool, default=False, help="do not log to MLflow")
+    parser.add_argument("--video", action="store_true", help="record the first episode")
+    parser.add_argument("--no_mlflow", action="store_true", help="do not log to MLflow")
 
 
-def split_argv(argv: list[str]) -> tuple[list[str], list[str], str | None, str]:
-    """(the arguments without ``--set`` pairs, those pairs, --ckpt_path, --checkpoint_root); bare ``--video`` and
-    ``--no_mlflow`` flags become ``true``."""
-    rest, sets, ckpt, root = [], [], None, "checkpoints"
+def split_argv(argv: list[str]) -> tuple[list[str], list[str], dict[str, str]]:
+    """(the other arguments, the ``--set`` pairs, {"ckpt_path", "checkpoint_root"} as given): the checkpoint has to
+    be read before the config is parsed, since its data module is the config's base."""
+    rest, sets, found = [], [], {"checkpoint_root": "checkpoints"}
     it = iter(argv)
     for a in it:
-        if a == "--set":
-            sets.append(next(it, ""))
-            continue
-        if a in ("--video", "--no_mlflow"):
-            rest += [a, "true"]
-            continue
-        rest.append(a)
-        if a in ("--ckpt_path", "--checkpoint_root"):
-            value = next(it, "")
-            rest.append(value)
-            ckpt, root = (value, root) if a == "--ckpt_path" else (ckpt, value)
-    return rest, sets, ckpt, root
+        name, eq, value = a.partition("=")
+        if name in ("--set", "--ckpt_path", "--checkpoint_root"):
+            value = value if eq else next(it, "")
+            if name == "--set":
+                sets.append(value)
+            else:
+                found[name[2:]] = value
+        else:
+            rest.append(a)
+    return rest, sets, found
 
 
 def data_section(ckpt: dict[str, Any], path: str) -> dict[str, Any]:
@@ -124,17 +122,16 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, vide
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    rest, set_pairs, ckpt_arg, root = split_argv(list(argv or []))
+    rest, set_pairs, given = split_argv(list(argv or []))
     overrides = parse_sets(set_pairs)
-    ckpt, data = None, []
-    if ckpt_arg and "--print_config" not in rest:
-        path = resolve_ckpt_path(ckpt_arg, root)
+    ckpt, pre = None, ["--checkpoint_root", given["checkpoint_root"]]
+    if given.get("ckpt_path") and "--print_config" not in rest:
+        path = resolve_ckpt_path(given["ckpt_path"], given["checkpoint_root"])
         ckpt = load_checkpoint(path)
         # the checkpoint's data module first; a --config, --data.* or --set given here overrides it
-        data = ["--data", json.dumps(data_section(ckpt, str(path)), default=str)]
-        rest[rest.index("--ckpt_path") + 1] = str(path)
+        pre += ["--ckpt_path", str(path), "--data", json.dumps(data_section(ckpt, str(path)), default=str)]
     sets = [x for k, v in overrides.items() for x in (f"--data.init_args.{k}", json.dumps(v))]
-    _, args = verb_config("evaluate", [*data, *rest, *sets], arguments)
+    _, args = verb_config("evaluate", [*pre, *rest, *sets], arguments)
     if ckpt is None:
         raise SystemExit("error: python -m mtil evaluate: --ckpt_path is required (a file, 'last' or an MLflow run id)")
     path = Path(args.ckpt_path)

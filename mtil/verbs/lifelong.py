@@ -25,11 +25,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(__doc__)
         return {}
     argv = expand_base_configs(argv)
-    _, parsed = verb_config("lifelong", argv)  # validates everything (and --print_config) before any work
+    if "--print_config" in argv:  # the config as every task's fit gets it (the probe below has no logger)
+        verb_config("lifelong", argv)
+    # the data module that serves the task sequence, built once; a bad key or value stops here in one line
+    probe, parsed = verb_config("lifelong", [*argv, "--trainer.logger", "false"], instantiate=True)
     cfg = LifelongConfig(**vars(parsed.lifelong))
-    probe = cli_main([*argv, "--trainer.logger", "false"], run=False)
 
-    def build_fit(stage: int, run_name: str, tags: str, exp_name: str) -> tuple[L.Trainer, Any]:
+    def build_fit(run_name: str, tags: str, exp_name: str) -> tuple[L.Trainer, Any]:
         cli = cli_main([*argv, "--trainer.logger.init_args.run_name", run_name, "--trainer.logger.init_args.tags", tags,
                         "--trainer.logger.init_args.experiment_name", exp_name], run=False)
         return cli.trainer, cli.model
