@@ -32,13 +32,16 @@ REPO = Path(__file__).resolve().parent.parent
 MTIL_FULL = {"memory_cue": ["memory.yaml"], "memory_sequence": ["memory_sequence.yaml"],
              "act_cube_lowdim": ["act_lowdim.yaml"], "act_insertion_lowdim": ["act_insertion_lowdim.yaml"],
              "robomimic_lift": ["robomimic_lift.yaml"], "robomimic_can": ["robomimic_can.yaml"],
-             "robomimic_square": ["robomimic_square.yaml"]}
+             "robomimic_square": ["robomimic_square.yaml"], "act_sequential_lowdim": ["act_sequential_lowdim.yaml"]}
 
 
-def mtil_variant(memory_config: str, extra: list[str]) -> dict[str, list[str]]:
-    """An MTIL ablation: its own config on the memory tasks, MTIL full's config with ``extra`` elsewhere."""
-    out = {task: [*configs, *extra] for task, configs in MTIL_FULL.items()}
-    out["memory_cue"], out["memory_sequence"] = [memory_config], [memory_config, "memory_sequence.yaml"]
+def mtil_variant(variant: str, extra: list[str] | None) -> dict[str, list[str]]:
+    """An MTIL ablation: its own configs (``memory_<variant>.yaml``, ``act_sequential_lowdim_<variant>.yaml``) on
+    the memory tasks; elsewhere MTIL full's config with ``extra`` (None: the memory tasks only)."""
+    out = {task: [*configs, *extra] for task, configs in MTIL_FULL.items()} if extra is not None else {}
+    out["memory_cue"] = [f"memory_{variant}.yaml"]
+    out["memory_sequence"] = [f"memory_{variant}.yaml", "memory_sequence.yaml"]
+    out["act_sequential_lowdim"] = [f"act_sequential_lowdim_{variant}.yaml"]
     return out
 
 
@@ -47,6 +50,7 @@ def baseline(prefix: str, cpu: bool = True) -> dict[str, list[str]]:
     size = "_cpu" if cpu else ""
     return {"memory_cue": [f"baselines/memory_{prefix}.yaml"], "memory_sequence": [f"baselines/memory_sequence_{prefix}.yaml"],
             "act_cube_lowdim": [f"baselines/act_lowdim_{prefix}{size}.yaml"],
+            "act_sequential_lowdim": [f"baselines/act_sequential_lowdim_{prefix}{size}.yaml"],
             "act_insertion_lowdim": [f"baselines/act_insertion_lowdim_{prefix}{size}.yaml"],
             **{f"robomimic_{t}": [f"baselines/robomimic_{t}_{prefix}{size if prefix == 'dp' else ''}.yaml"]
                for t in ("lift", "can", "square")}}
@@ -54,14 +58,16 @@ def baseline(prefix: str, cpu: bool = True) -> dict[str, list[str]]:
 
 METHODS: dict[str, tuple[str, dict[str, list[str]]]] = {
     "MTIL full (Mamba-2)": ("full", MTIL_FULL),
-    "MTIL 10-step window": ("10", mtil_variant("memory_window10.yaml", ["--model.history", "window=10"])),
-    "Transformer full": ("full", mtil_variant("memory_transformer.yaml", ["--model.backbone.kind", "transformer"])),
+    "MTIL 10-step window": ("10", mtil_variant("window10", ["--model.history", "window=10"])),
+    "MTIL Markovian": ("1", mtil_variant("markov", None)),
+    "Transformer full": ("full", mtil_variant("transformer", ["--model.backbone.kind", "transformer"])),
+    "LSTM full": ("full", mtil_variant("lstm", None)),
     "ACT": ("1", baseline("act")),
     "Diffusion Policy": ("2", baseline("dp")),
 }
 TASKS = list(next(iter(METHODS.values()))[1])
-SLUG = {"MTIL full (Mamba-2)": "mtil", "MTIL 10-step window": "mtil-w10", "Transformer full": "transformer", "ACT": "act",
-        "Diffusion Policy": "dp"}
+SLUG = {"MTIL full (Mamba-2)": "mtil", "MTIL 10-step window": "mtil-w10", "MTIL Markovian": "mtil-markov",
+        "Transformer full": "transformer", "LSTM full": "lstm", "ACT": "act", "Diffusion Policy": "dp"}
 
 
 def fit_argv(method: str, task: str, seed: int, tag: str, parent: str | None, quick: list[str]) -> list[str]:
@@ -133,6 +139,32 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def stage_table(rows: list[dict], task: str) -> str:
+    """The paper's sequential-insertion table: success of each stage (reached in order) and overall, mean ± std
+    over seeds, for every method run on ``task``; and the failures' most common reasons."""
+    got = [r for r in rows if r["task"] == task and r.get("stage_success")]
+    if not got:
+        return ""
+    n_stages = max(len(r["stage_success"]) for r in got)
+    out = [f"{task}: stage success (reached in order), mean ± std over seeds",
+           "| method | history | " + " | ".join(f"stage {i + 1}" for i in range(n_stages)) + " | overall | most common failure |",
+           "|---|---|" + "---:|" * (n_stages + 1) + "---|"]
+    for m in [m for m in METHODS if any(r["method"] == m for r in got)]:
+        runs = [r for r in got if r["method"] == m]
+        cells = []
+        for vals in [[r["stage_success"][i] for r in runs] for i in range(n_stages)] + [[r["success"] for r in runs]]:
+            sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
+            cells.append(f"{100 * statistics.mean(vals):.0f}% ± {100 * sd:.0f}")
+        reasons: dict[str, int] = {}
+        for r in runs:
+            for reason, n in (r.get("failures") or {}).items():
+                reasons[reason] = reasons.get(reason, 0) + n
+        worst = max(reasons.items(), key=lambda kv: kv[1]) if reasons else None
+        cells.append(f"{worst[0]} ({worst[1]} of {sum(r['completed'] for r in runs)})" if worst else "—")
+        out.append(f"| {m} (n={len(runs)}) | {METHODS[m][0]} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["memory_cue", "memory_sequence"], choices=TASKS)
@@ -145,7 +177,10 @@ def main() -> None:
     p.add_argument("--table_from", help="print the table of a runs.jsonl and exit")
     args = p.parse_args()
     if args.table_from:
-        print(table([json.loads(x) for x in Path(args.table_from).read_text().splitlines() if x.strip()]))
+        rows = [json.loads(x) for x in Path(args.table_from).read_text().splitlines() if x.strip()]
+        print(table(rows))
+        for task in sorted({r["task"] for r in rows if len(r.get("stage_success") or []) > 1}):
+            print("\n" + stage_table(rows, task))
         return
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -183,6 +218,7 @@ def main() -> None:
         row = {"method": method, "task": task, "seed": seed, "success": summary["success_rate"],
                "successes": sum(1 for e in summary["episodes_detail"] if e["success"] and not e["error"]),
                "completed": summary["completed"], "errors": summary["errors"], "stage_success": summary["stage_success"],
+               "failures": summary.get("failures", {}),
                "train_s": train_s, "resumed": "--ckpt_path" in argv, "checkpoint": best, "fit": ["python", "-m", "mtil", *argv],
                "evaluate": ["python", "-m", "mtil", "evaluate", *eval_argv]}
         with log.open("a") as f:
@@ -192,7 +228,10 @@ def main() -> None:
         per = (time.monotonic() - t_start) / n_run
         print(f"  success {summary['success_rate']:.1%}, trained in {train_s:.0f} s; "
               f"elapsed {time.monotonic() - t_start:.0f} s, ETA {per * (len(remaining) - i - 1):.0f} s", flush=True)
-    print("\n" + table([r for r in done if (r["method"], r["task"], r["seed"]) in set(todo)]))
+    ran = [r for r in done if (r["method"], r["task"], r["seed"]) in set(todo)]
+    print("\n" + table(ran))
+    for task in [t for t in args.tasks if any(len(r.get("stage_success") or []) > 1 for r in ran if r["task"] == t)]:
+        print("\n" + stage_table(ran, task))
 
 
 if __name__ == "__main__":

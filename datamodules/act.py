@@ -1,4 +1,5 @@
-"""ACT's simulated ALOHA episodes: generated here when missing, or any directory ACT's own scripts wrote.
+"""ACT's simulated ALOHA episodes (and the paper's sequential insertion, ``mtil.envs.aloha_sequential``): generated
+here when missing, or any directory ACT's own scripts wrote.
 
 Observation modes: ``images`` (qpos + cameras, the paper's setup) and ``lowdim`` (qpos + env_state, the object
 pose(s), for CPU training). Generation writes ACT's layout exactly (see ``datamodules.episodes``) plus, unless
@@ -38,7 +39,7 @@ class ACTDataModule(EpisodeDataModule):
     Args:
         data_dir: directory of ``episode_{i}.hdf5`` (ours or ACT's); generated there when it holds fewer than
             ``num_episodes`` and ``generate`` is true.
-        task: ``sim_transfer_cube`` or ``sim_insertion`` (for generation and rollouts).
+        task: ``sim_transfer_cube``, ``sim_insertion`` or ``sim_sequential_insertion`` (for generation and rollouts).
         obs_mode: ``images`` (qpos + ``cameras``) or ``lowdim`` (qpos + env_state).
         cameras: cameras to train on (ACT uses ``top``).
         image_size: (H, W) to resize frames to for training and rollouts; None keeps the stored size.
@@ -56,7 +57,7 @@ class ACTDataModule(EpisodeDataModule):
     def __init__(
         self,
         data_dir: str = "data/act/sim_transfer_cube",
-        task: Literal["sim_transfer_cube", "sim_insertion"] = "sim_transfer_cube",
+        task: Literal["sim_transfer_cube", "sim_insertion", "sim_sequential_insertion"] = "sim_transfer_cube",
         obs_mode: Literal["images", "lowdim"] = "images",
         cameras: list[str] | None = None,
         image_size: tuple[int, int] | None = None,

@@ -53,11 +53,13 @@ def write_episode(
     info: Mapping[str, Any] | None = None,
     sim: bool = True,
     compression: str | None = None,
+    extra: Mapping[str, np.ndarray] | None = None,
 ) -> Path:
-    """Write one episode atomically (temporary file + rename)."""
+    """Write one episode atomically (temporary file + rename). ``extra``: per-step arrays stored at the top level
+    beside ``action`` with their own dtype (e.g. the sequential task's ``stage``); readers ignore them."""
     path = Path(path)
     n = len(action)
-    for key, arr in {**lowdim, **(images or {})}.items():
+    for key, arr in {**lowdim, **(images or {}), **(extra or {})}.items():
         if len(arr) != n:
             raise ValueError(f"write_episode {path}: observation {key!r} has {len(arr)} steps, action has {n}")
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -67,6 +69,8 @@ def write_episode(
             if info:
                 f.attrs["mtil_info"] = json.dumps(dict(info))
             f.create_dataset("action", data=np.asarray(action, np.float32))
+            for key, arr in (extra or {}).items():
+                f.create_dataset(key, data=np.asarray(arr))
             obs = f.create_group("observations")
             for key, arr in lowdim.items():
                 obs.create_dataset(key, data=np.asarray(arr, np.float32))

@@ -67,7 +67,9 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     """Write ``episodes`` successful scripted episodes to ``out``, continuing after those already there.
     Frames are rendered as ACT's recordings are (shadows, multisampling) unless ``fast_render``.
 
-    Failed replays are not written (ACT's criterion: max reward 4). Returns counts, success rate and timing.
+    Failed replays are not written (ACT's criterion: max reward 4). Returns counts, success rate and timing, and
+    for ``sim_sequential_insertion`` the reasons of the failed attempts. Its episodes also store ``/stage``, the
+    number of stages reached by each step.
     """
     from mtil.envs.aloha import AlohaEnv
     from mtil.envs.aloha_scripted import generate_demonstration
@@ -81,7 +83,8 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
             info = json.loads(f.attrs.get("mtil_info", "{}"))
         next_seed = max(next_seed, int(info.get("seed", -1)) + 1)
     todo = episodes - len(existing)
-    stats = {"task": task, "written": 0, "attempts": 0, "already_there": len(existing), "seconds": 0.0, "final_success": 0}
+    stats: dict[str, Any] = {"task": task, "written": 0, "attempts": 0, "already_there": len(existing), "seconds": 0.0,
+                             "final_success": 0, "failures": {}}
     if todo <= 0:
         return stats
     ee_env = AlohaEnv(task, mode="ee", fast_render=True)  # renders nothing
@@ -99,11 +102,14 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                 lowdim["env_state"] = demo.env_state
             write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
                           info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward,
-                                "fast_render": fast_render})
+                                "fast_render": fast_render},
+                          extra=None if demo.stage is None else {"stage": demo.stage})
             stats["final_success"] += int(demo.final_reward >= 4)
             stats["written"] += 1
             index += 1
             bar.update(1)
+        elif demo.failure:
+            stats["failures"][demo.failure] = stats["failures"].get(demo.failure, 0) + 1
         bar.set_postfix(success=f"{stats['written'] / stats['attempts']:.0%}")
         next_seed += 1
     bar.close()

@@ -12,6 +12,7 @@ import concurrent.futures as cf
 import math
 import multiprocessing as mp
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, Protocol
@@ -91,6 +92,7 @@ class EpisodeResult:
     length: int = 0
     error: str | None = None
     flags: dict[str, bool] = field(default_factory=dict)  # other boolean outcomes in info, e.g. final_success
+    failure: str | None = None  # the environment's reason for a failure so far (``info["failure"]``), if it gives one
 
 
 def obs_for_policy(obs: Any, policy: Policy) -> dict[str, np.ndarray]:
@@ -177,6 +179,7 @@ def run_episodes(
                 res.success = bool(info.get("success", False))
                 res.stage_success = [bool(s) for s in info.get("stage_success", [res.success])]
                 res.flags = {k: bool(v) for k, v in info.items() if k.endswith("_success") and isinstance(v, (bool, np.bool_))}
+                res.failure = info.get("failure") if isinstance(info.get("failure"), str) else None
                 if record_first and i == 0:
                     frames.append(np.asarray(env.render()))
                 if terminated or truncated:
@@ -256,7 +259,8 @@ def run_episodes_parallel(
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     """Success rate with a 95% Wilson interval, per-stage success, mean return and length, over the episodes that
     ran to the end; errored episodes are counted in ``errors`` and never as failures. With every episode errored,
-    the rates are None (there is no result, not a 0 % one)."""
+    the rates are None (there is no result, not a 0 % one). ``failures`` counts the environment's reasons for the
+    completed episodes that failed (``info["failure"]``; "unknown" where it gives none)."""
     ok = [r for r in results if r.error is None]
     n = len(ok)
     k = sum(r.success for r in ok)
@@ -270,6 +274,7 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         ci = [max(centre - half, 0.0), min(centre + half, 1.0)]
     n_stages = max((len(r.stage_success) for r in ok), default=0)
     stage = [sum(r.stage_success[j] for r in ok if len(r.stage_success) > j) / n for j in range(n_stages)] if n else []
+    failures = Counter((r.failure or "unknown") for r in ok if not r.success)
     flag_names = sorted({k for r in ok for k in r.flags})
     flag_rates = {f"{k}_rate": sum(r.flags.get(k, False) for r in ok) / n for k in flag_names} if n else {}
     return {
@@ -279,6 +284,7 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         **flag_rates,
         "success_ci95": ci,
         "stage_success": stage,
+        "failures": dict(failures.most_common()),
         "mean_return": float(np.mean([r.ret for r in ok])) if ok else None,
         "mean_length": float(np.mean([r.length for r in ok])) if ok else None,
         "errors": len(results) - n,

@@ -1,4 +1,5 @@
-"""The ACT simulated ALOHA tasks (bimanual ViperX in MuJoCo): ``sim_transfer_cube`` and ``sim_insertion``.
+"""The simulated ALOHA tasks (bimanual ViperX in MuJoCo): ACT's ``sim_transfer_cube`` and ``sim_insertion``, and
+the paper's ``sim_sequential_insertion`` (``mtil.envs.aloha_sequential``).
 
 Built on the assets and task classes of the ``gym-aloha`` package, with dm_control. Two differences from its
 ``AlohaEnv``: the end-effector (mocap) variant is available for scripted demonstrations, and only the cameras
@@ -6,10 +7,12 @@ that are asked for are rendered, at the asked size, with cheap render settings (
 ~22 ms instead of ~117 ms per 480x640 frame on a CPU). Object poses are set per episode from a seed, never
 through gym-aloha's module-level ``BOX_POSE``.
 
-Observations: {"qpos": (14,), "qvel": (14,), "env_state": (7,) cube or (14,) peg + socket, <camera>: (3, H, W)
-uint8}. Actions (joint mode): 14 = per arm 6 joint targets + 1 normalised gripper command (0 closed, 1 open).
-Reward is contact-based with maximum 4; ``info["success"]`` is ACT's criterion (max reward 4 over the episode),
-``info["final_success"]`` requires reward 4 at the current step (a cube touched and dropped is not a success).
+Observations: {"qpos": (14,), "qvel": (14,), "env_state": (7,) cube or (14,) peg + socket or (7,) the sequential
+task's peg, <camera>: (3, H, W) uint8}. Actions (joint mode): 14 = per arm 6 joint targets + 1 normalised gripper
+command (0 closed, 1 open). Reward is contact-based with maximum 4; ``info["success"]`` is ACT's criterion (max
+reward 4 over the episode), ``info["final_success"]`` requires reward 4 at the current step (a cube touched and
+dropped is not a success). In the sequential task the reward is the number of stages reached in order, and
+``info["failure"]`` says what went wrong first (None while nothing has).
 """
 
 from __future__ import annotations
@@ -24,10 +27,13 @@ import numpy as np
 # Headless rendering: EGL unless the user chose (MuJoCo reads this when it is first imported).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TASKS = ("sim_transfer_cube", "sim_insertion")
+from mtil.envs import aloha_sequential as seq
+
+TASKS = ("sim_transfer_cube", "sim_insertion", seq.TASK)
 EPISODE_LEN = 400  # ACT: 400 steps of DT = 0.02 s for both scripted tasks
+TASK_LEN = {"sim_transfer_cube": EPISODE_LEN, "sim_insertion": EPISODE_LEN, seq.TASK: seq.EPISODE_LEN}
 MAX_REWARD = 4
-ENV_STATE_DIM = {"sim_transfer_cube": 7, "sim_insertion": 14}
+ENV_STATE_DIM = {"sim_transfer_cube": 7, "sim_insertion": 14, seq.TASK: 7}
 
 
 def sample_object_poses(task: str, seed: int) -> np.ndarray:
@@ -36,6 +42,8 @@ def sample_object_poses(task: str, seed: int) -> np.ndarray:
 
     if task == "sim_transfer_cube":
         return sample_box_pose(seed)
+    if task == seq.TASK:
+        return seq.sample_peg_pose(seed)
     return np.concatenate(sample_insertion_pose(seed))
 
 
@@ -73,7 +81,18 @@ def _make_tasks():
                 obs["gripper_ctrl"] = physics.data.ctrl.copy()
             return obs
 
-    class JointTask(_CameraMixin, sim.TransferCubeTask):
+    class _StagesMixin:
+        """The sequential task's reward: stages reached in order, tracked from contacts."""
+
+        task_name: str
+        tracker: seq.StageTracker | None = None
+
+        def sequential_reward(self, physics) -> float | None:
+            if self.task_name != seq.TASK:
+                return None
+            return float(self.tracker.update(seq.touching(physics), physics.named.data.qpos["peg_joint"].copy()))
+
+    class JointTask(_CameraMixin, _StagesMixin, sim.TransferCubeTask):
         def __init__(self, task: str, random=None):
             super().__init__(random=random)
             self.task_name = task
@@ -81,29 +100,36 @@ def _make_tasks():
         def initialize_episode(self, physics):
             from gym_aloha.constants import START_ARM_POSE
 
-            n_obj = 7 if self.task_name == "sim_transfer_cube" else 14
+            self.tracker = seq.StageTracker()
             with physics.reset_context():
                 physics.named.data.qpos[:16] = START_ARM_POSE
                 np.copyto(physics.data.ctrl, START_ARM_POSE)
-                physics.named.data.qpos[-n_obj:] = self.object_poses
+                physics.named.data.qpos[-ENV_STATE_DIM[self.task_name]:] = self.object_poses
             sim.BimanualViperXTask.initialize_episode(self, physics)
 
         def get_reward(self, physics):
+            reward = self.sequential_reward(physics)
+            if reward is not None:
+                return reward
             cls = sim.TransferCubeTask if self.task_name == "sim_transfer_cube" else sim.InsertionTask
             return cls.get_reward(self, physics)
 
-    class EETask(_CameraMixin, sim_end_effector.TransferCubeEndEffectorTask):
+    class EETask(_CameraMixin, _StagesMixin, sim_end_effector.TransferCubeEndEffectorTask):
         def __init__(self, task: str, random=None):
             super().__init__(random=random)
             self.task_name = task
 
         def initialize_episode(self, physics):
+            self.tracker = seq.StageTracker()
             self.initialize_robots(physics)
-            n_obj = 7 if self.task_name == "sim_transfer_cube" else 14
+            n_obj = ENV_STATE_DIM[self.task_name]
             np.copyto(physics.data.qpos[16 : 16 + n_obj], self.object_poses)
             sim_end_effector.BimanualViperXEndEffectorTask.initialize_episode(self, physics)
 
         def get_reward(self, physics):
+            reward = self.sequential_reward(physics)
+            if reward is not None:
+                return reward
             cls = (sim_end_effector.TransferCubeEndEffectorTask if self.task_name == "sim_transfer_cube"
                    else sim_end_effector.InsertionEndEffectorTask)
             return cls.get_reward(self, physics)
@@ -115,12 +141,12 @@ class AlohaEnv(gym.Env):
     """Gymnasium wrapper of one ALOHA task in joint (``mode="joint"``) or end-effector (``mode="ee"``) control.
 
     Args:
-        task: ``sim_transfer_cube`` or ``sim_insertion``.
+        task: one of ``TASKS``.
         cameras: cameras rendered into the observation (``top``, ``angle``, ``left_pillar``, ...); none for low-dim.
         height, width: camera resolution.
         mode: ``joint`` (the benchmark and its rollouts) or ``ee`` (mocap control for scripted demonstrations).
         render_mode: ``rgb_array`` makes ``render()`` return the ``top`` camera (for videos).
-        horizon: steps per episode.
+        horizon: steps per episode (None: the task's, ``TASK_LEN``).
         fast_render: cheaper frames (no shadows, no multisampling); the default renders as ACT's recordings do.
             Training data and rollouts must use the same setting (the ACT data module passes its own).
     """
@@ -128,7 +154,7 @@ class AlohaEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(self, task: str = "sim_transfer_cube", cameras: Sequence[str] = (), height: int = 480, width: int = 640,
-                 mode: Literal["joint", "ee"] = "joint", render_mode: str | None = None, horizon: int = EPISODE_LEN,
+                 mode: Literal["joint", "ee"] = "joint", render_mode: str | None = None, horizon: int | None = None,
                  fast_render: bool = False) -> None:
         if task not in TASKS:
             raise ValueError(f"AlohaEnv: task must be one of {TASKS}, got {task!r}")
@@ -136,11 +162,15 @@ class AlohaEnv(gym.Env):
         from dm_control.rl import control
         from gym_aloha.constants import ASSETS_DIR, DT
 
-        self.task_name, self.mode, self.render_mode, self.horizon = task, mode, render_mode, horizon
+        self.task_name, self.mode, self.render_mode = task, mode, render_mode
+        self.horizon = horizon or TASK_LEN[task]
         self.cameras, self.height, self.width = list(cameras), height, width
-        stem = task.removeprefix("sim_")
-        xml = ASSETS_DIR / (f"bimanual_viperx_end_effector_{stem}.xml" if mode == "ee" else f"bimanual_viperx_{stem}.xml")
-        physics = mujoco.Physics.from_xml_path(str(xml))
+        if task == seq.TASK:
+            physics = mujoco.Physics.from_xml_string(seq.scene_xml(mode), assets=seq.scene_assets())
+        else:
+            stem = task.removeprefix("sim_")
+            xml = ASSETS_DIR / (f"bimanual_viperx_end_effector_{stem}.xml" if mode == "ee" else f"bimanual_viperx_{stem}.xml")
+            physics = mujoco.Physics.from_xml_path(str(xml))
         if fast_render:
             fast_render_settings(physics)
         if mode == "ee":
@@ -170,9 +200,12 @@ class AlohaEnv(gym.Env):
         return obs
 
     def _info(self, reward: float) -> dict[str, Any]:
-        return {"success": self.max_reward >= MAX_REWARD, "final_success": reward >= MAX_REWARD,
+        info = {"success": self.max_reward >= MAX_REWARD, "final_success": reward >= MAX_REWARD,
                 "max_reward": self.max_reward,
                 "stage_success": [self.max_reward >= k for k in range(1, MAX_REWARD + 1)]}
+        if self.task_name == seq.TASK:
+            info["failure"] = self._task.tracker.reason() if self._task.tracker is not None else None
+        return info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)

@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from mtil.envs.aloha import EPISODE_LEN, MAX_REWARD, AlohaEnv
+from mtil.envs import aloha_sequential as seq
+from mtil.envs.aloha import EPISODE_LEN, MAX_REWARD, TASK_LEN, AlohaEnv
 
 
 def _quat(axis: tuple[float, float, float], degrees: float) -> np.ndarray:
@@ -98,9 +99,91 @@ def insertion_waypoints(peg_xyz: np.ndarray, socket_xyz: np.ndarray, left0: np.n
     return left, right
 
 
-def scripted_waypoints(task: str, object_poses: np.ndarray, left0: np.ndarray, right0: np.ndarray) -> tuple[list[Waypoint], list[Waypoint]]:
+HANDOVER = np.array([0.0, 0.5, 0.22])  # the peg's centre during the handover (sequential insertion)
+READY = np.array([0.10, 0.5, 0.22])  # the peg's centre while the right arm holds the ready pose
+LEFT_REST = np.array([-0.22, 0.5, 0.27])  # where the left gripper waits after the handover
+# Grasp targets (mocap target - peg centre): a gripper pitched 60 degrees down closes on what lies at its target's
+# x and ~1 cm below it, as ACT's picks (the target 3 cm below a pose sampled 4 cm above the resting peg).
+LEFT_GRASP = np.array([-0.05, 0.0, 0.0])  # the left gripper takes the peg's -x half; 1 cm lower than ACT's
+# pick because the joint-space replay holds the fingers ~7 mm higher than the end-effector rollout did
+RIGHT_GRASP = np.array([0.05, 0.0, 0.01])  # the right one its +x half
+HANDOVER_T = 235  # the peg has come to rest in the left gripper: the right gripper aims at where it is
+REPLAN_T = 330  # both arms reach their hold targets (the soft weld settles over the next ~15 steps)
+
+
+def sequential_insertion_waypoints(peg_xyz: np.ndarray, left0: np.ndarray, right0: np.ndarray, holds: tuple[int, int],
+                                   peg_at_handover: np.ndarray | None = None,
+                                   held: np.ndarray | None = None) -> tuple[list[Waypoint], list[Waypoint]]:
+    """The sequential-insertion demonstration: the left gripper picks the peg at its -x half and lifts it to the
+    handover point; the right gripper takes its +x half, the left lets go and moves back to ``LEFT_REST``; the
+    right arm holds the ready pose for ``holds[0]`` steps, inserts the peg into socket A (towards -x), comes back
+    to the same ready pose, holds it ``holds[1]`` steps, inserts the peg into socket B and lets go. Orientations
+    are ACT's pick orientations; both arms are still from step ``REPLAN_T`` to the end of the first hold.
+
+    Closed loop where a grasp leaves the peg somewhere else than planned (as a teleoperator would look):
+    ``peg_at_handover`` is the peg's centre at ``HANDOVER_T`` (the right gripper grasps it there), ``held`` the
+    right mocap target minus the peg's centre at the end of the first hold, when the arm has settled (the
+    insertions are aimed with it); the defaults are the planned values, which the targets before those steps use."""
+    pick_left = _mul(right0[3:], _quat((0, 1, 0), 60))
+    pick_right = _mul(right0[3:], _quat((0, 1, 0), -60))
+    above = np.array([0, 0, 0.11])
+    left_meet = HANDOVER + LEFT_GRASP
+    left = [
+        Waypoint(0, left0[:3], left0[3:], 0), Waypoint(90, peg_xyz + LEFT_GRASP + above, pick_left, 1),
+        Waypoint(130, peg_xyz + LEFT_GRASP, pick_left, 1), Waypoint(160, peg_xyz + LEFT_GRASP, pick_left, 0),
+        Waypoint(220, left_meet, pick_left, 0), Waypoint(275, left_meet, pick_left, 0),
+        # the left arm rests in its pick orientation: turning the gripper back to its start orientation makes the soft
+        # weld drift for ~150 steps, and the two holds would not look alike
+        Waypoint(290, left_meet, pick_left, 1), Waypoint(300, left_meet + [-0.05, 0, 0.02], pick_left, 1),
+        Waypoint(320, LEFT_REST, pick_left, 0), Waypoint(seq.EPISODE_LEN, LEFT_REST, pick_left, 0),
+    ]
+    meet = (HANDOVER if peg_at_handover is None else np.asarray(peg_at_handover, np.float64)) + RIGHT_GRASP
+    hold = RIGHT_GRASP if held is None else np.asarray(held, np.float64)
+    ready = READY + RIGHT_GRASP  # the same mocap target both times
+    right = [Waypoint(0, right0[:3], right0[3:], 0), Waypoint(180, HANDOVER + RIGHT_GRASP + above, pick_right, 1),
+             Waypoint(HANDOVER_T, meet + above, pick_right, 1), Waypoint(260, meet, pick_right, 1),
+             Waypoint(275, meet, pick_right, 0), Waypoint(290, meet, pick_right, 0), Waypoint(REPLAN_T, ready, pick_right, 0)]
+    to_ready = REPLAN_T - 290
+    t = REPLAN_T + holds[0]
+    for k, name in enumerate("ab"):
+        socket = seq.SOCKETS[name]
+        # the peg's -x end touches the pin when its centre is at pin end + peg half length; the target goes 12 mm
+        # further and is held 20 steps because the soft mocap weld lags (~1 cm 15 steps after it stops), and 6 mm
+        # lower because the peg rises ~6 mm as the arm reaches out (measured); pressing harder makes the joint
+        # replay's stiff servos push the peg out of the grip
+        contact = socket + [seq.PIN_HALF_LEN + seq.PEG_HALF[0], 0, 0]
+        outside = contact + [seq.SLEEVE_HALF_LEN - seq.PIN_HALF_LEN + 0.04, 0, 0]
+        press = contact + [-0.012, 0, -0.006] + hold
+        # a pause outside the socket lets the weld's lag settle before going in
+        right += [Waypoint(t, ready, pick_right, 0), Waypoint(t + 30, outside + hold, pick_right, 0),
+                  Waypoint(t + 40, outside + hold, pick_right, 0), Waypoint(t + 65, press, pick_right, 0),
+                  Waypoint(t + 85, press, pick_right, 0)]
+        if k == 0:  # back out of socket A and to the same ready pose the same way as after the handover: the
+            # joints' static friction (the waist's 50 N m against its servo's 800 N m/rad) makes where an arm stops
+            # depend on where it came from
+            right += [Waypoint(t + 110, outside + hold, pick_right, 0), Waypoint(t + 140, meet, pick_right, 0),
+                      Waypoint(t + 140 + to_ready, ready, pick_right, 0)]
+            t += 140 + to_ready + holds[1]
+        else:  # leave the peg in socket B
+            away = outside + hold + [0.03, 0, 0.05]
+            right += [Waypoint(t + 95, press, pick_right, 1), Waypoint(t + 120, away, pick_right, 1),
+                      Waypoint(seq.EPISODE_LEN, away, pick_right, 1)]
+    return left, right
+
+
+def sample_holds(seed: int) -> tuple[int, int]:
+    """The two ready-pose holds of a sequential-insertion demonstration, 15-30 steps each (longer than a 10-step
+    window), drawn from the episode's seed."""
+    h = np.random.default_rng([seed, 16]).integers(15, 31, size=2)
+    return int(h[0]), int(h[1])
+
+
+def scripted_waypoints(task: str, object_poses: np.ndarray, left0: np.ndarray, right0: np.ndarray,
+                       seed: int = 0) -> tuple[list[Waypoint], list[Waypoint]]:
     if task == "sim_transfer_cube":
         return transfer_cube_waypoints(object_poses[:3], left0, right0)
+    if task == seq.TASK:
+        return sequential_insertion_waypoints(object_poses[:3], left0, right0, sample_holds(seed))
     return insertion_waypoints(object_poses[:3], object_poses[7:10], left0, right0)
 
 
@@ -114,6 +197,8 @@ class Demonstration:
     ee_max_reward: float
     max_reward: float
     final_reward: float
+    stage: np.ndarray | None = None  # (T,) stages reached by each step (sequential insertion only)
+    failure: str | None = None
 
     @property
     def success(self) -> bool:
@@ -132,9 +217,15 @@ def generate_demonstration(task: str, seed: int, cameras: tuple[str, ...] = ("to
     ee_env.reset(seed=seed, options=None if object_poses is None else {"object_poses": object_poses})
     poses = ee_env._task.object_poses.copy()
     raw = ee_env.raw_obs
-    left_wp, right_wp = scripted_waypoints(task, poses, raw["mocap_pose_left"], raw["mocap_pose_right"])
+    left_wp, right_wp = scripted_waypoints(task, poses, raw["mocap_pose_left"], raw["mocap_pose_right"], seed)
     joints, grippers = [raw["qpos"].copy()], [raw["gripper_ctrl"].copy()]  # the reset's entry: action[0]
-    for t in range(EPISODE_LEN):
+    length, seen, holds = TASK_LEN[task], {}, sample_holds(seed)
+    for t in range(length):
+        if task == seq.TASK and t in (HANDOVER_T, REPLAN_T + holds[0]):  # look where the peg is (the waypoints' doc)
+            peg = ee_env.raw_obs["env_state"][:3]
+            seen["handover" if t == HANDOVER_T else "held"] = peg.copy() if t == HANDOVER_T else ee_env.physics.data.mocap_pos[1] - peg
+            left_wp, right_wp = sequential_insertion_waypoints(poses[:3], raw["mocap_pose_left"], raw["mocap_pose_right"],
+                                                               holds, seen.get("handover"), seen.get("held"))
         ee_env.step(np.concatenate([interpolate(left_wp, t), interpolate(right_wp, t)]))
         joints.append(ee_env.raw_obs["qpos"].copy())
         grippers.append(ee_env.raw_obs["gripper_ctrl"].copy())
@@ -146,15 +237,17 @@ def generate_demonstration(task: str, seed: int, cameras: tuple[str, ...] = ("to
 
     obs, _ = joint_env.reset(seed=seed, options={"object_poses": poses})
     rec: dict[str, list[Any]] = {"qpos": [], "qvel": [], "env_state": [], **{c: [] for c in cameras}}
-    reward = 0.0
+    reward, stages = 0.0, []
     for t in range(len(traj)):  # all 401, as ACT (the last target only counts for the success check)
-        if t < EPISODE_LEN:
+        if t < length:
             for k in rec:
                 rec[k].append(obs[k] if k not in cameras else obs[k].transpose(1, 2, 0))
-        obs, reward, *_ = joint_env.step(traj[t])
-    traj = traj[:EPISODE_LEN]
+        obs, reward, *_, info = joint_env.step(traj[t])
+        stages.append(joint_env.max_reward)  # stages reached once the action of step t has been applied
+    traj = traj[:length]
     return Demonstration(
         qpos=np.stack(rec["qpos"]), qvel=np.stack(rec["qvel"]), env_state=np.stack(rec["env_state"]),
         action=traj.astype(np.float32), images={c: np.stack(rec[c]) for c in cameras},
         ee_max_reward=ee_max, max_reward=joint_env.max_reward, final_reward=reward,
+        stage=np.asarray(stages[:length], np.int64) if task == seq.TASK else None, failure=info.get("failure"),
     )

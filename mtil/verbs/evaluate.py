@@ -189,4 +189,5 @@ def describe_summary(path: Path, s: dict[str, Any]) -> str:
     extra = "".join(f"{k}: {v:.1%}; " for k, v in s.items() if k.endswith("_success_rate") and k != "success_rate")
     return (f"{path}: success {s['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}) over {s['completed']} completed episodes; "
             f"{extra}stages {[round(x, 3) for x in s['stage_success']]}; mean return {s['mean_return']:.3f}; "
-            f"mean length {s['mean_length']:.1f}; errors {s['errors']} of {s['episodes']}; {s['seconds']:.1f} s")
+            f"mean length {s['mean_length']:.1f}; errors {s['errors']} of {s['episodes']}; {s['seconds']:.1f} s"
+            + "".join(f"\n  failed {n}x: {reason}" for reason, n in s.get("failures", {}).items() if reason != "unknown"))

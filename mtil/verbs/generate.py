@@ -1,6 +1,7 @@
 """``python -m mtil generate``: scripted demonstrations written in the dataset layouts users already have.
 
     python -m mtil generate act --task sim_transfer_cube --episodes 50 --out data/act/sim_transfer_cube
+    python -m mtil generate act --task sim_sequential_insertion --episodes 50 --cameras --out data/act/sim_sequential_insertion_lowdim
     python -m mtil generate robomimic --task Lift --episodes 200 --out data/robomimic/lift/low_dim.hdf5
 """
 
@@ -12,10 +13,13 @@ from typing import Any
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mtil.envs.aloha import TASKS as ALOHA_TASKS  # no simulator is imported with it
+
     p = argparse.ArgumentParser(prog="python -m mtil generate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="benchmark", required=True)
-    act = sub.add_parser("act", help="ACT's simulated ALOHA tasks, in ACT's episode_{i}.hdf5 layout")
-    act.add_argument("--task", choices=["sim_transfer_cube", "sim_insertion"], required=True)
+    act = sub.add_parser("act", help="the simulated ALOHA tasks (ACT's two and the paper's sequential insertion), in ACT's "
+                                     "episode_{i}.hdf5 layout")
+    act.add_argument("--task", choices=list(ALOHA_TASKS), required=True)
     act.add_argument("--episodes", type=int, default=50, help="successful episodes wanted in --out")
     act.add_argument("--out", required=True, help="directory; a re-run continues after the episodes already there")
     act.add_argument("--cameras", nargs="*", default=["top"], help="cameras to render (none for low-dim only)")

@@ -1,0 +1,101 @@
+"""The sequential-insertion task: scene, scripted demonstrations, the stage detector, the ambiguous holds, rollouts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mtil.envs import aloha_sequential as seq
+
+pytestmark = pytest.mark.sim
+
+# measured on seeds 0-11: the hold ends differ by at most 0.024 (a joint angle in rad or a quaternion entry) and
+# the demonstrations' median step-to-step change of the largest entry is 0.012 (benchmarks/RESULTS.md)
+HOLD_TOLERANCE = 0.03
+
+
+@pytest.fixture(scope="module")
+def demo():
+    from mtil.envs.aloha_scripted import generate_demonstration
+
+    return generate_demonstration(seq.TASK, 3, cameras=())
+
+
+def peg_at(centre: np.ndarray) -> np.ndarray:
+    return np.array([*centre, 1.0, 0.0, 0.0, 0.0])
+
+
+def test_scripted_episode_reaches_the_four_stages_in_order(demo):
+    assert demo.success and demo.failure is None
+    assert demo.action.shape == (seq.EPISODE_LEN, 14) and demo.env_state.shape == (seq.EPISODE_LEN, 7)
+    assert demo.stage.shape == (seq.EPISODE_LEN,) and demo.stage[0] == 0 and demo.stage[-1] == 4
+    assert (np.diff(demo.stage) >= 0).all() and set(np.diff(demo.stage)) <= {0, 1}  # one stage at a time
+    first = [int(np.argmax(demo.stage >= k)) for k in range(1, 5)]
+    assert first == sorted(first) and len(set(first)) == 4
+
+
+def test_stage_detector_on_hand_placed_pegs():
+    from mtil.envs.aloha import AlohaEnv
+
+    env = AlohaEnv(seq.TASK)
+    env.reset(seed=0)
+    deep = seq.PIN_HALF_LEN + seq.PEG_HALF[0] + 0.002  # the peg's end 2 mm short of the pin
+    for name, socket in seq.SOCKETS.items():
+        assert seq.socket_of_state(env.physics, peg_at(socket + [deep, 0, 0])) == name
+        # at the sleeve's mouth, not in far enough
+        assert seq.socket_of_state(env.physics, peg_at(socket + [deep + 0.02, 0, 0])) == "none"
+    assert seq.socket_of_state(env.physics, peg_at([-0.18, 0.5, seq.PEG_HALF[2]])) == "none"  # on the table
+    # beside socket A's mouth at the right depth but outside the sleeve in y
+    assert seq.socket_of_state(env.physics, peg_at(seq.SOCKETS["a"] + [deep + 0.01, 0.06, 0])) == "none"
+
+
+def test_stage_tracker_keeps_the_order_and_names_the_first_mistake():
+    left = {frozenset(("peg", f)) for f in seq.FINGERS["left"]}
+    right = {frozenset(("peg", f)) for f in seq.FINGERS["right"]}
+    deep = seq.PIN_HALF_LEN + seq.PEG_HALF[0] + 0.002
+    in_a, in_b, air = peg_at(seq.SOCKETS["a"] + [deep, 0, 0]), peg_at(seq.SOCKETS["b"] + [deep, 0, 0]), peg_at([0, 0.5, 0.2])
+    t = seq.StageTracker()
+    assert [t.update(left, air), t.update(right, air), t.update(right, in_b)] == [1, 2, 2]  # B before A: no stage
+    assert t.failure == "went to socket B before A"
+    assert [t.update(right, in_a), t.update(right, in_b)] == [3, 4] and t.reason() is None
+    t = seq.StageTracker()
+    assert t.update(right, air) == 0 and t.reason() == "the left gripper never lifted the peg"  # right first: nothing
+    t.update(left, air)
+    t.update({frozenset(("peg", "table"))}, peg_at([0, 0.5, 0.01]))
+    assert t.stage == 1 and t.reason() == "dropped the peg after stage 1"
+
+
+def test_the_two_ready_pose_holds_look_alike(demo):
+    from mtil.envs.aloha_scripted import REPLAN_T, sample_holds
+
+    h1, h2 = sample_holds(3)
+    assert 15 <= h1 <= 30 and 15 <= h2 <= 30  # longer than a 10-step window
+    end1 = REPLAN_T + h1 - 1
+    end2 = end1 + 1 + 180 + h2 - 1  # the second hold starts 180 steps after the first ends (sequential_insertion_waypoints)
+    obs = np.concatenate([demo.qpos, demo.env_state], 1)
+    assert demo.stage[end1] == 2 and demo.stage[end2] == 3
+    assert np.abs(obs[end1] - obs[end2]).max() < HOLD_TOLERANCE
+    # while the peg is on its way between them, the observation is far from the hold's
+    assert np.abs(obs[end1 + 60] - obs[end1]).max() > 10 * HOLD_TOLERANCE
+
+
+def test_headless_rollout_logs_stages_and_failure_reasons():
+    from mtil.envs.aloha import AlohaEnv
+    from mtil.nn import BackboneConfig, EncoderConfig
+    from mtil.policy import MTILPolicy
+    from mtil.rollout import run_episodes, summarize
+
+    policy = MTILPolicy({"qpos": [14], "env_state": [7]}, 14, chunk_size=4,
+                        backbone=BackboneConfig(d_model=16, n_layers=1, d_state=8, headdim=8),
+                        encoder=EncoderConfig(lowdim_hidden=16))
+    policy.normalizer.set_stats({"action": {"mean": torch.zeros(14), "std": torch.full((14,), 1e-3)},
+                                 "qpos": {"mean": torch.zeros(14), "std": torch.ones(14)},
+                                 "env_state": {"mean": torch.zeros(7), "std": torch.ones(7)}})
+    results, frames = run_episodes(policy, lambda render_mode=None: AlohaEnv(seq.TASK, render_mode=render_mode), [0, 1],
+                                   max_steps=5, record_first=True)
+    s = summarize(results)
+    assert s["completed"] == 2 and s["errors"] == 0 and s["success_rate"] == 0.0
+    assert s["stage_success"] == [0.0] * 4  # four stages logged, none reached in five steps
+    assert s["failures"] == {"the left gripper never lifted the peg": 2}
+    assert len(frames) == 6 and frames[0].shape == (240, 320, 3)
