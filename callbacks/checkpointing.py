@@ -2,7 +2,8 @@
 
 ``RunCheckpoint`` writes to ``<root_dir>/<MLflow run id>/`` so runs never overwrite each other's files, stores
 the run id inside each checkpoint (so ``--ckpt_path`` resumes the same run), and tags the run with the best
-checkpoint (``mtil.best_checkpoint``, ``mtil.best_val_loss``) so it can be found from the MLflow UI.
+checkpoint (``best_checkpoint``: its artifact path, ``best_val_loss``, ``best_epoch``, ``best_checkpoint_local``)
+so it can be found from the MLflow UI's overview, whose tag column cuts long names.
 
 Every write is atomic (``mtil.checkpoints.AtomicCheckpointIO``), a ``run.json`` marks the run's directory as
 soon as the fit starts (what ``--ckpt_path last`` goes by), and ``last.ckpt`` is rewritten at the end of every
@@ -13,6 +14,7 @@ the newest state and a resume neither repeats nor misses a metric.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_only
 
 from mtil.checkpoints import AtomicCheckpointIO, pid_alive, write_run_marker
-from mtil.tracking import CKPT_RUN_KEY, mlflow_logger
+from mtil.tracking import CKPT_RUN_KEY, checkpoint_artifact_dir, mlflow_logger
 
 
 class RunCheckpoint(ModelCheckpoint):
@@ -100,9 +102,18 @@ class RunCheckpoint(ModelCheckpoint):
             return
         best = Path(self.best_model_path)
         client, run = logger.experiment, logger.run_id
-        client.set_tag(run, "mtil.best_checkpoint", f"{best.stem}/{best.name}")  # artifact path (log_model="all")
-        client.set_tag(run, "mtil.best_val_loss", f"{float(self.best_model_score):.6g}" if self.best_model_score is not None else "")
-        client.set_tag(run, "mtil.best_checkpoint_local", str(best.resolve()))
+        client.set_tag(run, "best_checkpoint", f"{checkpoint_artifact_dir(best)}/{best.name}")  # uploaded at the end of fit
+        client.set_tag(run, "best_val_loss", f"{float(self.best_model_score):.6g}" if self.best_model_score is not None else "")
+        epoch = best_epoch(best)
+        if epoch is not None:
+            client.set_tag(run, "best_epoch", str(epoch))
+        client.set_tag(run, "best_checkpoint_local", str(best.resolve()))
+
+
+def best_epoch(path: str | Path) -> int | None:
+    """The epoch a checkpoint's name records (``epoch042-step000123.ckpt`` -> 42), if it does."""
+    m = re.search(r"epoch(\d+)", Path(path).name)
+    return int(m.group(1)) if m else None
 
 
 def remove_stale_temporaries(run_dir: Path) -> None:

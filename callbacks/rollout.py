@@ -55,6 +55,7 @@ class RolloutCallback(L.Callback):
         self.aggregation, self.max_steps, self.num_workers = aggregation, max_steps, num_workers
         self.timeout_s, self.video, self.env_factory = timeout_s, video, env_factory
         self.last: dict[str, Any] | None = None
+        self.history: list[dict[str, Any]] = []  # {epoch, success_rate, success_ci95, completed, errors} per evaluation
         self._env_checked = False
 
     def _factory(self, trainer: L.Trainer) -> Callable[..., Any] | None:
@@ -84,10 +85,12 @@ class RolloutCallback(L.Callback):
             self.evaluate(trainer, pl_module)
 
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self.evaluate(trainer, pl_module)
+        self.evaluate(trainer, pl_module, epoch=trainer.current_epoch - 1)  # the loop has counted the last epoch
 
     @rank_zero_only
-    def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, Any] | None:
+    def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int | None = None) -> dict[str, Any] | None:
+        """Run the rollouts now; ``epoch``: the training epoch they follow (default: the current one)."""
+        epoch = trainer.current_epoch if epoch is None else epoch
         factory = self._factory(trainer)
         if factory is None:
             rank_zero_warn("RolloutCallback: no environment (the data module has no env_factory); skipping rollouts")
@@ -98,6 +101,7 @@ class RolloutCallback(L.Callback):
             results, frames = run_episodes_parallel(
                 policy, factory, episode_seeds(self.seed, self.episodes), self.aggregation, self.max_steps,
                 self.num_workers, self.timeout_s, record_first=self.video,
+                progress=f"rollouts after epoch {epoch} ({self.episodes} episodes)",
             )
         except Exception as e:  # noqa: BLE001 - rollouts must never end the training run
             rank_zero_warn(f"RolloutCallback: rollouts failed ({type(e).__name__}: {e}); training continues")
@@ -125,6 +129,8 @@ class RolloutCallback(L.Callback):
             except Exception as e:  # noqa: BLE001 - a video is a nicety; losing the run for it is not
                 rank_zero_warn(f"RolloutCallback: could not write or log the video ({type(e).__name__}: {e})")
         self.last = summary
+        self.history.append({"epoch": epoch, **{k: summary[k] for k in
+                                                                 ("success_rate", "success_ci95", "completed", "errors")}})
         return summary
 
     def _log_metrics(self, trainer: L.Trainer, metrics: dict[str, float]) -> None:

@@ -1,8 +1,15 @@
-"""What every MLflow run records besides metrics: the resolved config, normalisation statistics, versions, commit."""
+"""What every MLflow run records besides metrics: the resolved config, normalisation statistics, versions, commit,
+the training data as an MLflow dataset input, and MLflow's system metrics (CPU, memory, GPU; ``system/*``).
+
+System metrics are on by default (MLflow's own default is off): ``MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING=false``
+turns them off, ``MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL`` sets the seconds between samples (10).
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import platform
 import subprocess
 from importlib import metadata
@@ -83,6 +90,80 @@ class MLflowSaveConfig(SaveConfigCallback):
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         logger = mlflow_logger(trainer)
         policy = getattr(pl_module, "policy", None)
-        if logger is None or policy is None or trainer.global_rank != 0:
+        if logger is None or trainer.global_rank != 0:
             return
-        logger.experiment.log_text(logger.run_id, json.dumps(policy.normalizer.stats(), indent=1), "normalization.json")
+        if policy is not None:
+            logger.experiment.log_text(logger.run_id, json.dumps(policy.normalizer.stats(), indent=1), "normalization.json")
+        dm = getattr(trainer, "datamodule", None)
+        if dm is not None:
+            log_dataset_input(logger, dm)
+        self._monitor = start_system_metrics(logger)
+
+    def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._stop_monitor()
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        self._stop_monitor()
+
+    def _stop_monitor(self) -> None:
+        monitor = getattr(self, "_monitor", None)
+        if monitor is not None:
+            self._monitor = None
+            try:
+                monitor.finish()
+            except Exception:  # noqa: BLE001 - a sampler must never fail the run
+                pass
+
+
+def data_source(dm: Any) -> str:
+    """Where a data module reads from: its directory or file, else its class."""
+    for attr in ("data_dir", "path", "url"):
+        value = getattr(dm, attr, None)
+        if value:
+            return str(Path(value).resolve()) if not str(value).startswith(("http://", "https://", "s3://")) else str(value)
+    return type(dm).__name__
+
+
+def data_digest(source: str) -> str:
+    """A digest of what the source holds (file names and sizes), so runs on different data show different ones."""
+    h = hashlib.sha1(source.encode())
+    path = Path(source)
+    files = sorted(p for p in path.rglob("*") if p.is_file() and "feature_cache" not in p.parts) if path.is_dir() else [path]
+    for f in files:
+        if f.is_file():
+            h.update(f"{f.relative_to(path) if path.is_dir() else f.name}:{f.stat().st_size}".encode())
+    return h.hexdigest()[:16]
+
+
+def log_dataset_input(logger: Any, dm: Any) -> None:
+    """The training data as the run's MLflow dataset input (source, digest, trajectory counts)."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    source = data_source(dm)
+    counts = {k: len(ds) for k, ds in (("train", getattr(dm, "train_set", None)), ("val", getattr(dm, "val_set", None)))
+              if ds is not None and hasattr(ds, "__len__")}
+    dataset = Dataset(name=f"{type(dm).__name__}:{Path(source).name}", digest=data_digest(source), source_type="local"
+                      if Path(source).exists() else "code", source=json.dumps({"uri": source}),
+                      profile=json.dumps({"trajectories": counts}))
+    try:
+        logger.experiment.log_inputs(logger.run_id, datasets=[DatasetInput(dataset, [InputTag("mlflow.data.context", "training")])])
+    except Exception as e:  # noqa: BLE001 - the record of the data is a nicety; the run goes on
+        print(f"warning: could not log the dataset input to MLflow ({type(e).__name__}: {e})")
+
+
+def start_system_metrics(logger: Any) -> Any:
+    """MLflow's system-metrics sampler on the run, unless turned off; None when off or unavailable."""
+    if os.environ.get("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "true").lower() in ("false", "0", "no"):
+        return None
+    try:
+        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+        interval = float(os.environ.get("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "10"))
+        resumed = bool(getattr(logger, "resumed", False))
+        monitor = SystemMetricsMonitor(logger.run_id, sampling_interval=interval, resume_logging=resumed,
+                                       tracking_uri=logger._tracking_uri)
+        monitor.start()
+        return monitor
+    except Exception as e:  # noqa: BLE001 - e.g. psutil missing: the run goes on without them
+        print(f"warning: no system metrics ({type(e).__name__}: {e})")
+        return None

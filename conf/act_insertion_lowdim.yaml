@@ -1,5 +1,10 @@
 # conf/act_lowdim.yaml on sim_insertion.
 base: [act_insertion.yaml, act_lowdim.yaml]
+trainer:
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: act_sim_insertion_lowdim
 checkpoint:
   root_dir: checkpoints/act_sim_insertion_lowdim
 data:

@@ -1,6 +1,10 @@
 # conf/act.yaml with low-dimensional observations (qpos + object pose): trains on a CPU.
 base: act.yaml
 trainer:
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: act_sim_transfer_cube_lowdim  # apart from the image runs
   max_epochs: 100  # transfer cube: 90-100% rollout success from epoch 50 on (benchmarks/RESULTS.md)
   check_val_every_n_epoch: 10
   callbacks:

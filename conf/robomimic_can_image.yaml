@@ -1,6 +1,11 @@
 # conf/robomimic_can.yaml with the agentview and eye-in-hand cameras (84x84) + proprioception, as Robomimic's
 # image datasets (for a downloaded file: can/ph/image_v15.hdf5); the small CNN trains on a CPU, slowly.
 base: [robomimic_can.yaml, robomimic_lift_image.yaml]
+trainer:
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: robomimic_can_image  # apart from the low-dim runs
 checkpoint:
   root_dir: checkpoints/robomimic_can_image
 data:

@@ -1,6 +1,11 @@
 # conf/robomimic_lift.yaml with the agentview and eye-in-hand cameras (84x84) + proprioception, as Robomimic's
 # image datasets; the small CNN trains on a CPU, slowly.
 base: robomimic_lift.yaml
+trainer:
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: robomimic_lift_image  # apart from the low-dim runs
 checkpoint:
   root_dir: checkpoints/robomimic_lift_image
 data:

@@ -111,6 +111,8 @@ class PolicyModule(L.LightningModule):
             loss = loss + penalty
         self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=bsz, sync_dist=True)
         self.log("train/valid_pairs", count.float(), on_step=True, on_epoch=False, batch_size=bsz)
+        if self._trainer is not None and self.trainer.optimizers:  # the rate this step used, for charts by step or epoch
+            self.log("lr", self.trainer.optimizers[0].param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=bsz)
         mask = batch[MASK]
         self.log("train/padding_fraction", 1.0 - mask.sum() / mask.numel(), on_step=False, on_epoch=True, batch_size=bsz,
                  sync_dist=True)

@@ -20,6 +20,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
 from mtil.aggregation import ActionAggregator
 
@@ -113,11 +114,13 @@ def run_episodes(
     max_steps: int | None = None,
     record_first: bool = False,
     deadline: float | None = None,
+    progress: str | None = None,
 ) -> tuple[list[EpisodeResult], list[np.ndarray]]:
     """Run one episode per seed; returns the results and, if ``record_first``, the frames of the first episode.
 
     An environment that raises is reported in its ``EpisodeResult.error``; the other episodes go on.
     ``deadline`` (a ``time.monotonic()`` value) stops every episode still running as a timeout.
+    ``progress``: a bar with this title over the control steps, with the episodes done and their success so far.
     """
     agg_cfg = control_aggregation(policy, aggregation)
     policy = policy.eval()
@@ -148,9 +151,15 @@ def run_episodes(
     agg = ActionAggregator(policy.chunk_size, agg_cfg.mode, agg_cfg.m, agg_cfg.query_every)
     if record_first and live[0]:
         frames.append(np.asarray(envs[0].render()))
+    bar = tqdm(total=horizon, desc=progress, unit="step", leave=False, disable=progress is None)
     for _ in range(horizon):
         if not any(live):
             break
+        if progress is not None:
+            ended = [r for r, alive in zip(results, live) if not alive]
+            bar.set_postfix_str(f"{len(ended)}/{len(results)} episodes done, "
+                                f"{sum(r.success and r.error is None for r in ended)} succeeded", refresh=False)
+            bar.update(1)
         if deadline is not None and time.monotonic() > deadline:
             for i in range(len(seeds)):
                 if live[i]:
@@ -187,6 +196,7 @@ def run_episodes(
             except Exception as e:  # noqa: BLE001
                 results[i].error = f"step: {type(e).__name__}: {e}"
                 live[i] = False
+    bar.close()
     for env in envs:
         if env is not None:
             try:
@@ -215,16 +225,18 @@ def run_episodes_parallel(
     num_workers: int = 0,
     timeout_s: float = 600.0,
     record_first: bool = False,
+    progress: str | None = None,
 ) -> tuple[list[EpisodeResult], list[np.ndarray]]:
     """``run_episodes`` in this process (num_workers=0) or split over spawned worker processes.
 
     A worker that dies or outlives ``timeout_s`` is reported in the results of its episodes, never a hang.
+    ``progress``: a bar with this title (over steps in this process, over episodes with workers).
     """
     aggregation = control_aggregation(policy, aggregation)
     seeds = [int(s) for s in seeds]
     deadline = time.monotonic() + timeout_s
     if num_workers <= 0:
-        return run_episodes(policy, make_env, seeds, aggregation, max_steps, record_first, deadline)
+        return run_episodes(policy, make_env, seeds, aggregation, max_steps, record_first, deadline, progress)
     frames: list[np.ndarray] = []
     head: list[EpisodeResult] = []
     if record_first and seeds:  # the recorded episode runs here, the rest in workers
@@ -234,6 +246,7 @@ def run_episodes_parallel(
     parts = [p for p in np.array_split(np.array(seeds, dtype=np.int64), num_workers) if len(p)]
     results: dict[int, EpisodeResult] = {}
     pool = cf.ProcessPoolExecutor(max_workers=len(parts), mp_context=mp.get_context("spawn"))
+    bar = tqdm(total=len(seeds), desc=progress, unit="episode", leave=False, disable=progress is None)
     try:
         futures = {pool.submit(_worker, (type(policy), policy.init_kwargs, cpu_state), make_env, p.tolist(), aggregation, max_steps,
                                max(deadline - time.monotonic(), 1.0)): p.tolist() for p in parts}
@@ -241,6 +254,8 @@ def run_episodes_parallel(
             try:
                 for r in fut.result(timeout=max(deadline - time.monotonic(), 0.1) + 30):
                     results[r.seed] = r
+                bar.update(len(part))
+                bar.set_postfix_str(f"{sum(r.success and r.error is None for r in results.values())} succeeded")
             except cf.TimeoutError:
                 for s in part:
                     results[s] = EpisodeResult(s, error="timeout: worker did not finish")
@@ -249,6 +264,7 @@ def run_episodes_parallel(
                 for s in part:
                     results[s] = EpisodeResult(s, error=msg)
     finally:
+        bar.close()
         for proc in list(getattr(pool, "_processes", {}).values()):
             if proc.is_alive():
                 proc.terminate()

@@ -6,7 +6,9 @@ Open the embedded store with ``mlflow ui --backend-store-uri sqlite:///mlflow.db
 ``MTILMLFlowLogger`` adds what a resumable service needs on top of Lightning's logger: the store is created
 once under a file lock before anything uses it, so fits started together do not race (an older-schema store
 stops with the command that upgrades it); run names
-come from the OS's entropy, not from the seeded ``random``; a resumed run keeps one value per (metric, step), so
+come from the config and the time (``run_name_for``), never from the seeded ``random``; checkpoints are uploaded
+under ``checkpoints/`` when the fit ends (the best two and ``last`` by default, every one as it is written with
+``log_model: all``); a resumed run keeps one value per (metric, step), so
 its history equals an uninterrupted run's; a changed hyper-parameter on resume is recorded as a tag instead of
 being refused by MLflow halfway; and a failed resume leaves a FINISHED run FINISHED.
 """
@@ -17,8 +19,11 @@ import json
 import math
 import os
 import secrets
+import shlex
+import time
 import warnings
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 import lightning as L
@@ -28,7 +33,7 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 # key of the checkpoint entry that records the MLflow run which wrote it ({run_id, experiment_id, tracking_uri})
 CKPT_RUN_KEY = "mtil_mlflow"
 # metrics whose values depend on the machine's speed: allowed to differ between an attempt and its resume
-TIMING_MARKS = ("per_sec", "seconds", "time/", "_time")
+TIMING_MARKS = ("per_sec", "seconds", "time/", "_time", "system/")  # system/: MLflow's CPU/memory sampler
 
 
 def is_timing(key: str) -> bool:
@@ -69,12 +74,18 @@ def prepare_store(uri: str) -> None:
             raise RuntimeError(f"MLflow store {db}: cannot be opened or created ({type(e).__name__}: {text.splitlines()[0][:200] if text else ''})") from e
 
 
-def new_run_name() -> str:
-    """An MLflow-style name (``predicate-noun-123``) drawn from the OS's entropy: ``seed_everything`` seeds
-    Python's ``random``, from which MLflow draws its names, so every seeded run would get the same one."""
-    from mlflow.utils import name_utils
+def run_name_for(stem: str = "mtil") -> str:
+    """``<config stem>-<YYYYmmdd-HHMMSS>-<4 hex>``: what ran and when, distinct for runs started in the same second.
+    Never from Python's ``random``, which ``seed_everything`` seeds (MLflow's own names would repeat)."""
+    return f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
 
-    return f"{secrets.choice(name_utils._GENERATOR_PREDICATES)}-{secrets.choice(name_utils._GENERATOR_NOUNS)}-{secrets.randbelow(1000)}"
+
+def ui_hint(uri: str, experiment_id: str | None, run_id: str | None) -> str:
+    """How to open a run: the ``mlflow ui`` command for an embedded store, the server's address otherwise."""
+    page = f"#/experiments/{experiment_id}/runs/{run_id}" if experiment_id and run_id else ""
+    if uri.startswith("sqlite:///"):
+        return f"mlflow ui --backend-store-uri {shlex.quote(uri)}, then http://127.0.0.1:5000/{page}"
+    return f"{uri.rstrip('/')}/{page}"
 
 
 def mlflow_logger(trainer: L.Trainer) -> MLFlowLogger | None:
@@ -87,9 +98,10 @@ class MTILMLFlowLogger(MLFlowLogger):
 
     Args:
         experiment_name: MLflow experiment.
-        run_name: MLflow run name (default: a fresh random name).
+        run_name: MLflow run name (default: ``run_name_for``; ``python -m mtil fit`` uses the config's name).
         tracking_uri: None means $MLFLOW_TRACKING_URI, else the embedded ``sqlite:///mlflow.db``.
-        log_model: ``all`` uploads every checkpoint as it is written (so the best one is in MLflow while training).
+        log_model: True uploads the checkpoints the run keeps (the best two and ``last``) when the fit ends; ``all``
+            every checkpoint as it is written (hundreds of MB per epoch for an image policy); False none.
         run_id: continue this run instead of starting one (set by ``--ckpt_path`` on resume).
         tags: extra run tags.
     """
@@ -99,7 +111,7 @@ class MTILMLFlowLogger(MLFlowLogger):
         experiment_name: str = "mtil",
         run_name: str | None = None,
         tracking_uri: str | None = None,
-        log_model: Literal[True, False, "all"] = "all",
+        log_model: Literal[True, False, "all"] = True,
         run_id: str | None = None,
         tags: dict[str, str] | None = None,
         artifact_location: str | None = None,
@@ -107,7 +119,7 @@ class MTILMLFlowLogger(MLFlowLogger):
         uri = resolve_tracking_uri(tracking_uri)
         prepare_store(uri)
         super().__init__(
-            experiment_name=experiment_name, run_name=run_name or (None if run_id else new_run_name()),
+            experiment_name=experiment_name, run_name=run_name or (None if run_id else run_name_for()),
             tracking_uri=uri, log_model=log_model, run_id=run_id, tags=tags, artifact_location=artifact_location,
         )
         self.resumed = run_id is not None
@@ -173,6 +185,16 @@ class MTILMLFlowLogger(MLFlowLogger):
         if new:
             super().log_hyperparams(new)
 
+    # ----------------------------------------------------------------------------------------- checkpoints
+    def _scan_and_log_checkpoints(self, checkpoint_callback: Any) -> None:
+        """Upload the checkpoints not uploaded yet (or rewritten since) under ``checkpoints/<name>/``, apart from
+        the run's config, statistics and videos at the top of the artifact tree."""
+        from lightning.pytorch.loggers.utilities import _scan_checkpoints
+
+        for written, path, _score, _tag in _scan_checkpoints(checkpoint_callback, self._logged_model_time):
+            self.experiment.log_artifact(self._run_id, path, checkpoint_artifact_dir(path))
+            self._logged_model_time[path] = written
+
     # ---------------------------------------------------------------------------------------------- status
     def remember_status(self) -> None:
         """Called before a resume sets the run to RUNNING: the status to go back to if the resume fails."""
@@ -190,6 +212,11 @@ class MTILMLFlowLogger(MLFlowLogger):
             self.experiment.set_terminated(self.run_id, "FINISHED")
             return
         super().finalize(status)
+
+
+def checkpoint_artifact_dir(path: str | Path) -> str:
+    """Where a checkpoint file goes in its run's artifacts."""
+    return f"checkpoints/{Path(path).stem}"
 
 
 def _same(a: float, b: float) -> bool:

@@ -30,11 +30,13 @@ def test_fit_logs_run_and_resume_continues_it(workdir):
     rid = run.info.run_id
     assert "val/loss" in run.data.metrics and "train/loss_step" in run.data.metrics
     arts = {a.path for a in client.list_artifacts(rid)}
-    assert {"config.yaml", "normalization.json", "environment.json", "last"} <= arts
-    assert any(a.path.endswith(".ckpt") for a in client.list_artifacts(rid, "last"))
+    assert {"config.yaml", "normalization.json", "environment.json", "checkpoints"} <= arts
+    uploaded = {a.path for a in client.list_artifacts(rid, "checkpoints")}
+    assert "checkpoints/last" in uploaded and 2 <= len(uploaded) <= 3  # the kept ones only: best two and last
     assert run.data.params["model.backbone.d_model"] == "16"
-    best = run.data.tags["mtil.best_checkpoint"]
-    assert any(a.path == best for a in client.list_artifacts(rid, best.split("/")[0]))
+    best = run.data.tags["best_checkpoint"]
+    assert best.startswith("checkpoints/epoch") and int(run.data.tags["best_epoch"]) in (0, 1)
+    assert any(a.path == best for a in client.list_artifacts(rid, best.rsplit("/", 1)[0]))
     steps_before = [m.step for m in client.get_metric_history(rid, "val/loss")]
     ckpt_dir = workdir / "checkpoints" / "memory_cue" / rid
     assert (ckpt_dir / "last.ckpt").is_file()

@@ -15,7 +15,8 @@ def frames(n=5):
 def test_mp4_is_written(tmp_path):
     out = video.write_video(tmp_path / "a.mp4", frames())
     assert out == tmp_path / "a.mp4" and out.stat().st_size > 0
-    assert sum(1 for _ in imageio.get_reader(out)) == 5
+    back = [f for f in imageio.get_reader(out)]
+    assert len(back) == 5 and min(back[0].shape[:2]) >= 256  # 30 x 40 enlarged 9x (then padded to 16s)
 
 
 def test_gif_fallback_when_ffmpeg_cannot_start(tmp_path, monkeypatch):
@@ -30,5 +31,5 @@ def test_gif_fallback_when_ffmpeg_cannot_start(tmp_path, monkeypatch):
     out = video.write_video(tmp_path / "a.mp4", frames())
     assert out == tmp_path / "a.gif" and not (tmp_path / "a.mp4").exists()
     back = imageio.mimread(out)
-    assert len(back) == 5 and back[0].shape[:2] == (30, 40)
+    assert len(back) == 5 and back[0].shape[:2] == (270, 360)  # enlarged 9x, pixels kept sharp
     assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]  # nothing half-written left behind

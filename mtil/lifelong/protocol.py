@@ -28,7 +28,7 @@ from mtil.lifelong.config import LifelongConfig
 from mtil.lifelong.ewc import EWC
 from mtil.lifelong.metrics import lifelong_metrics
 from mtil.rollout import check_env, episode_seeds, run_episodes_parallel, summarize
-from mtil.tracking import resolve_tracking_uri
+from mtil.tracking import resolve_tracking_uri, ui_hint
 
 
 def evaluate_task(policy: nn.Module, dm: Any, task: int, cfg: LifelongConfig) -> float:
@@ -104,7 +104,8 @@ def run(cfg: LifelongConfig, dm0: Any, build_fit: BuildFit, exp_name: str = "lif
     except RuntimeError as e:
         raise SystemExit(f"error: lifelong: {e}") from e
 
-    client = mlflow.MlflowClient(resolve_tracking_uri(os.environ.get("MLFLOW_TRACKING_URI")))
+    uri = resolve_tracking_uri(os.environ.get("MLFLOW_TRACKING_URI"))
+    client = mlflow.MlflowClient(uri)
     ewc = EWC(cfg.ewc_strength, cfg.ewc_gamma) if cfg.strategy == "ewc" else None
     success = np.zeros((K, K))
     curves: list[list[float]] = []
@@ -184,7 +185,8 @@ def run(cfg: LifelongConfig, dm0: Any, build_fit: BuildFit, exp_name: str = "lif
     except BaseException:
         client.set_terminated(parent, status="FAILED")
         raise
-    print(f"[lifelong] FWT {metrics['fwt']:.3f}  NBT {metrics['nbt']:.3f}  AUC {metrics['auc']:.3f}  (MLflow run {parent})")
+    print(f"[lifelong] FWT {metrics['fwt']:.3f}  NBT {metrics['nbt']:.3f}  AUC {metrics['auc']:.3f}  (MLflow run {parent})\n"
+          f"[lifelong] open {ui_hint(uri, client.get_run(parent).info.experiment_id, parent)}")
     if cfg.output:
         write_json(cfg.output, result)
     return result

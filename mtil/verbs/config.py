@@ -31,15 +31,16 @@ from callbacks.run_metadata import MLflowSaveConfig
 from mtil.checkpoints import SAFE_CLASSES, check_compatible, load_checkpoint, resolve_ckpt_path
 from mtil.lifelong.config import LifelongConfig
 from mtil.module import MTILModule, PolicyModule
-from mtil.tracking import CKPT_RUN_KEY, prepare_store, resolve_tracking_uri
+from mtil.tracking import CKPT_RUN_KEY, prepare_store, resolve_tracking_uri, run_name_for
 
 LOGGER_CLASS = "mtil.tracking.MTILMLFlowLogger"
 VerbArguments = Callable[[Any], None]  # adds a verb's own options to the parser
 
 
 class MTILCLI(LightningCLI):
-    def __init__(self, *args: Any, verb_arguments: VerbArguments | None = None, instantiate: bool = True, **kwargs: Any) -> None:
-        self.verb_arguments, self.instantiate = verb_arguments, instantiate
+    def __init__(self, *args: Any, verb_arguments: VerbArguments | None = None, instantiate: bool = True,
+                 run_stem: str = "mtil", **kwargs: Any) -> None:
+        self.verb_arguments, self.instantiate, self.run_stem = verb_arguments, instantiate, run_stem
         super().__init__(*args, **kwargs)
 
     def add_arguments_to_parser(self, parser: Any) -> None:
@@ -83,12 +84,19 @@ class MTILCLI(LightningCLI):
             # of validation batches. Users who need it can give a DDPStrategy with broadcast_buffers: true.
             cfg.trainer.strategy = Namespace(class_path="lightning.pytorch.strategies.DDPStrategy",
                                              init_args=Namespace(broadcast_buffers=False))
-        if not self.subcommand or not cfg.get("ckpt_path"):
-            return
         logger = cfg.trainer.get("logger")
-        if self.subcommand == "fit" and logger is not None and not isinstance(logger, (bool, list)) \
-                and getattr(logger, "class_path", None) in (LOGGER_CLASS, "lightning.pytorch.loggers.MLFlowLogger"):
+        mlflow = logger is not None and not isinstance(logger, (bool, list)) \
+            and getattr(logger, "class_path", None) in (LOGGER_CLASS, "lightning.pytorch.loggers.MLFlowLogger")
+        if self.subcommand == "fit" and mlflow and cfg.get("ckpt_path"):
             continue_run(cfg.ckpt_path, logger.init_args)
+        if self.subcommand == "fit" and mlflow and not logger.init_args.get("run_id") and not logger.init_args.get("run_name"):
+            logger.init_args.run_name = run_name_for(self.run_stem)  # what ran and when, not a seeded random name
+
+    def after_fit(self) -> None:
+        if self.trainer.is_global_zero:
+            from mtil.verbs.summary import fit_summary
+
+            print("\n" + fit_summary(self.trainer), flush=True)
 
     def _check_ckpt(self) -> None:
         ckpt = self.config_init[self.subcommand].get("ckpt_path")
@@ -186,14 +194,16 @@ def cli_main(args: list[str] | None = None, run: bool = True, verb_arguments: Ve
              instantiate: bool = True, parser_kwargs: dict[str, Any] | None = None) -> MTILCLI:
     """Entry point for the Lightning verbs; ``args`` lets tests drive the CLI from Python. A bad key, value or
     file stops with a few lines naming it (and the nearest valid key), not the whole usage."""
-    argv = expand_base_configs(list(sys.argv[1:] if args is None else args))
+    given = list(sys.argv[1:] if args is None else args)
+    argv = expand_base_configs(given)
+    stem = config_stem(given)
     warnings.filterwarnings("ignore", message=".*args parameter is intended to run from within Python.*")
     if not run or parser_kwargs:
-        return _cli(argv, run, verb_arguments, instantiate, parser_kwargs or {})
+        return _cli(argv, run, verb_arguments, instantiate, parser_kwargs or {}, stem)
     verbs = ("fit", "validate", "test", "predict")
     quiet = {"exit_on_error": False, **{v: {"exit_on_error": False} for v in verbs}}
     try:
-        return _cli(argv, run, verb_arguments, instantiate, quiet)
+        return _cli(argv, run, verb_arguments, instantiate, quiet, stem)
     except ArgumentError as e:
         message = str(e)
         if argv and argv[0] in verbs and message.startswith(f"unrecognized arguments: {argv[0]}"):
@@ -203,6 +213,16 @@ def cli_main(args: list[str] | None = None, run: bool = True, verb_arguments: Ve
             except ArgumentError as inner:
                 message = str(inner)
         raise SystemExit(short_error(f"python -m mtil {argv[0] if argv else ''}".strip(), message)) from None
+
+
+def config_stem(argv: list[str]) -> str:
+    """The name of the last config file given (``--config conf/act_lowdim.yaml`` -> ``act_lowdim``), else ``mtil``."""
+    stem = "mtil"
+    for i, a in enumerate(argv):
+        value = a.split("=", 1)[1] if a.startswith("--config=") else (argv[i + 1] if a == "--config" and i + 1 < len(argv) else None)
+        if value and is_config_file(value):
+            stem = Path(value).stem
+    return stem
 
 
 def short_error(prog: str, message: str) -> str:
@@ -275,7 +295,7 @@ def nearest_key_hint(message: str) -> str | None:
 
 
 def _cli(argv: list[str], run: bool, verb_arguments: VerbArguments | None, instantiate: bool,
-         parser_kwargs: dict[str, Any]) -> MTILCLI:
+         parser_kwargs: dict[str, Any], run_stem: str = "mtil") -> MTILCLI:
     return MTILCLI(
         PolicyModule,
         None,
@@ -291,6 +311,7 @@ def _cli(argv: list[str], run: bool, verb_arguments: VerbArguments | None, insta
         verb_arguments=verb_arguments,
         instantiate=instantiate,
         parser_kwargs=parser_kwargs,
+        run_stem=run_stem,
     )
 
 

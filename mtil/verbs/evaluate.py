@@ -23,7 +23,7 @@ from mtil.checkpoints import SAFE_CLASSES, load_checkpoint, resolve_ckpt_path
 from mtil.files import write_json
 from mtil.baselines import module_class
 from mtil.rollout import control_aggregation, episode_seeds, run_episodes_parallel, summarize
-from mtil.tracking import CKPT_RUN_KEY, resolve_tracking_uri
+from mtil.tracking import CKPT_RUN_KEY, resolve_tracking_uri, ui_hint
 from mtil.verbs.config import namespace_spec, verb_config
 from mtil.video import write_video
 
@@ -83,13 +83,24 @@ def data_section(ckpt: dict[str, Any], path: str) -> dict[str, Any]:
     return {"class_path": class_path, "init_args": hp}
 
 
+def run_uri(ckpt: dict[str, Any]) -> str:
+    """The store an evaluation is logged to: $MLFLOW_TRACKING_URI, else the training run's, else ./mlflow.db."""
+    info = ckpt.get(CKPT_RUN_KEY) or {}
+    return os.environ.get("MLFLOW_TRACKING_URI") or info.get("tracking_uri") or resolve_tracking_uri()
+
+
+def mlflow_run_info(ckpt: dict[str, Any], run_id: str) -> Any:
+    import mlflow
+
+    return mlflow.MlflowClient(run_uri(ckpt)).get_run(run_id).info
+
+
 def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, video: Path | None) -> str | None:
     """A child run of the training run (or a run in ``mtil_evaluate``) holding the summary."""
     import mlflow
 
     info = ckpt.get(CKPT_RUN_KEY) or {}
-    uri = os.environ.get("MLFLOW_TRACKING_URI") or info.get("tracking_uri") or resolve_tracking_uri()
-    client = mlflow.MlflowClient(uri)
+    client = mlflow.MlflowClient(run_uri(ckpt))
     parent = info.get("run_id")
     if parent:
         exp_id = client.get_run(parent).info.experiment_id
@@ -157,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     t0 = time.monotonic()
     results, frames = run_episodes_parallel(
         module.policy, factory, episode_seeds(args.seed, args.episodes), agg, args.max_steps,
-        args.num_workers, args.timeout_s, record_first=args.video,
+        args.num_workers, args.timeout_s, record_first=args.video, progress=f"evaluate ({args.episodes} episodes)",
     )
     summary = summarize(results)
     summary.update({"checkpoint": str(path), "seconds": time.monotonic() - t0, "seed": args.seed,
@@ -172,6 +183,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 print(f"warning: could not write the video ({type(e).__name__}: {e})")
         if not args.no_mlflow:
             summary["mlflow_run_id"] = log_to_mlflow(ckpt, summary, args, video)
+            run = mlflow_run_info(ckpt, summary["mlflow_run_id"])
+            print(f"run        {run.run_name} ({run.run_id})\n"
+                  f"open       {ui_hint(run_uri(ckpt), run.experiment_id, run.run_id)}")
     if args.output:
         write_json(args.output, summary)
     if summary["errors"]:

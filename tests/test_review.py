@@ -1,0 +1,65 @@
+"""What a reviewer reads: the closing lines of a fit, run names, the uploaded checkpoints, per-step metrics."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from conftest import mlflow_client, tiny_fit_args
+from mtil.cli import cli_main
+from mtil.tracking import run_name_for, ui_hint
+
+ROLLOUTS = ["--trainer.callbacks.every_n_epochs", "1", "--trainer.callbacks.episodes", "4", "--trainer.callbacks.video", "false"]
+
+
+def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
+    cli_main(tiny_fit_args(epochs=2, extra=ROLLOUTS))
+    tail = capsys.readouterr().out.strip().splitlines()[-15:]
+    text = "\n".join(tail)
+    (run,) = mlflow_client().search_runs([mlflow_client().get_experiment_by_name("memory_cue").experiment_id])
+    rid, name = run.info.run_id, run.info.run_name
+    assert f"run        {name} ({rid}), experiment memory_cue: finished after 2 epochs" in text
+    best = re.search(r"best       val/loss ([\d.e-]+) at epoch (\d+): (\S+)", text)
+    assert best and Path(best.group(3)).is_file() and rid in best.group(3)
+    assert abs(float(best.group(1)) - float(run.data.tags["best_val_loss"])) < 1e-4
+    assert best.group(2) == run.data.tags["best_epoch"]
+    # rollouts ran after epoch 0 (every epoch but the last) and at the end: both are in the summary
+    assert re.search(r"rollouts   at the end \(epoch 1\): [\d.]+% success \(95% CI [\d.]+%-[\d.]+%\) over 4 episodes; best "
+                     r"[\d.]+% at epoch [01]", text)
+    assert f"open       mlflow ui --backend-store-uri sqlite:///{workdir}/mlflow.db, then " \
+           f"http://127.0.0.1:5000/#/experiments/{run.info.experiment_id}/runs/{rid}" in text
+    assert f"evaluate   python -m mtil evaluate --ckpt_path {best.group(3)} --episodes 50" in text
+
+
+def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):
+    cli_main(tiny_fit_args(epochs=1))
+    cli_main(tiny_fit_args(epochs=1))
+    client = mlflow_client()
+    runs = client.search_runs([client.get_experiment_by_name("memory_cue").experiment_id])
+    names = [r.info.run_name for r in runs]
+    assert len(set(names)) == 2 and all(re.fullmatch(r"memory-\d{8}-\d{6}-[0-9a-f]{4}", n) for n in names)
+    # the learning rate of every step is a metric (charts by step or epoch: 'epoch' is logged beside it)
+    lr = client.get_metric_history(runs[0].info.run_id, "lr")
+    assert len(lr) >= 3 and lr[0].value < lr[-1].value  # warm-up
+    assert client.get_metric_history(runs[0].info.run_id, "epoch")
+
+
+def test_run_name_and_ui_hint_helpers():
+    a, b = run_name_for("act_lowdim"), run_name_for("act_lowdim")
+    assert a != b and a.startswith("act_lowdim-")
+    assert ui_hint("http://mlflow.internal:5000/", "3", "abc") == "http://mlflow.internal:5000/#/experiments/3/runs/abc"
+
+
+def test_the_run_records_its_dataset_and_system_metrics(workdir, monkeypatch):
+    monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "0.5")
+    cli_main(tiny_fit_args(epochs=3))
+    client = mlflow_client()
+    (run,) = client.search_runs([client.get_experiment_by_name("memory_cue").experiment_id])
+    (inp,) = client.get_run(run.info.run_id).inputs.dataset_inputs
+    assert inp.dataset.name == "MemoryDataModule:cue" and len(inp.dataset.digest) == 16
+    assert json.loads(inp.dataset.source)["uri"] == str(workdir / "data" / "cue")
+    counts = json.loads(inp.dataset.profile)["trajectories"]
+    assert counts["train"] + counts["val"] == 12 and counts["val"] >= 1
+    assert [t.value for t in inp.tags if t.key == "mlflow.data.context"] == ["training"]
+    assert any(k.startswith("system/cpu_utilization") for k in client.get_run(run.info.run_id).data.metrics)
