@@ -19,7 +19,7 @@ from typing import Any
 import lightning as L
 from lightning.pytorch.cli import SaveConfigCallback
 
-from mtil.tracking import mlflow_logger
+from mtil.tracking import mark_training_experiment, mlflow_logger
 
 PACKAGES = ("mtil", "torch", "lightning", "torchmetrics", "mlflow", "timm", "numpy", "h5py", "gymnasium", "mujoco", "robosuite", "mamba-ssm")
 MAX_PARAM_LEN = 500
@@ -67,6 +67,7 @@ class MLflowSaveConfig(SaveConfigCallback):
         if logger is None:
             return
         client, run_id = logger.experiment, logger.run_id
+        mark_training_experiment(client, logger.experiment_id)
         text = self.parser.dump(self.config, skip_none=False)
         resumed = bool(client.get_run(run_id).data.params)
         if resumed:

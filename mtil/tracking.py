@@ -81,11 +81,20 @@ def run_name_for(stem: str = "mtil") -> str:
 
 
 def ui_hint(uri: str, experiment_id: str | None, run_id: str | None) -> str:
-    """How to open a run: the ``mlflow ui`` command for an embedded store, the server's address otherwise."""
-    page = f"#/experiments/{experiment_id}/runs/{run_id}" if experiment_id and run_id else ""
+    """How to open a run: the ``mlflow ui`` command for an embedded store, the server's address otherwise; the
+    page in MLflow 3's *Model training* view (its UI opens in the GenAI view unless the address asks)."""
+    page = f"#/experiments/{experiment_id}/runs/{run_id}?workflowType=machine_learning" if experiment_id and run_id else ""
     if uri.startswith("sqlite:///"):
         return f"mlflow ui --backend-store-uri {shlex.quote(uri)}, then http://127.0.0.1:5000/{page}"
     return f"{uri.rstrip('/')}/{page}"
+
+
+def mark_training_experiment(client: Any, experiment_id: str) -> None:
+    """Tag an experiment as model training, so that MLflow 3's UI opens it in its *Model training* view (runs,
+    metrics, charts) and not in the GenAI view, where runs are listed as "Evaluations". A kind already set stays."""
+    key = "mlflow.experimentKind"
+    if key not in client.get_experiment(experiment_id).tags:
+        client.set_experiment_tag(experiment_id, key, "custom_model_development")
 
 
 def mlflow_logger(trainer: L.Trainer) -> MLFlowLogger | None:

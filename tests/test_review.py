@@ -28,7 +28,7 @@ def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
     assert re.search(r"rollouts   at the end \(epoch 1\): [\d.]+% success \(95% CI [\d.]+%-[\d.]+%\) over 4 episodes; best "
                      r"[\d.]+% at epoch [01]", text)
     assert f"open       mlflow ui --backend-store-uri sqlite:///{workdir}/mlflow.db, then " \
-           f"http://127.0.0.1:5000/#/experiments/{run.info.experiment_id}/runs/{rid}" in text
+           f"http://127.0.0.1:5000/#/experiments/{run.info.experiment_id}/runs/{rid}?workflowType=machine_learning" in text
     assert f"evaluate   python -m mtil evaluate --ckpt_path {best.group(3)} --episodes 50" in text
 
 
@@ -48,7 +48,8 @@ def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):
 def test_run_name_and_ui_hint_helpers():
     a, b = run_name_for("act_lowdim"), run_name_for("act_lowdim")
     assert a != b and a.startswith("act_lowdim-")
-    assert ui_hint("http://mlflow.internal:5000/", "3", "abc") == "http://mlflow.internal:5000/#/experiments/3/runs/abc"
+    assert ui_hint("http://mlflow.internal:5000/", "3", "abc") == \
+        "http://mlflow.internal:5000/#/experiments/3/runs/abc?workflowType=machine_learning"
 
 
 def test_the_run_records_its_dataset_and_system_metrics(workdir, monkeypatch):
@@ -63,3 +64,5 @@ def test_the_run_records_its_dataset_and_system_metrics(workdir, monkeypatch):
     assert counts["train"] + counts["val"] == 12 and counts["val"] >= 1
     assert [t.value for t in inp.tags if t.key == "mlflow.data.context"] == ["training"]
     assert any(k.startswith("system/cpu_utilization") for k in client.get_run(run.info.run_id).data.metrics)
+    # the UI opens the experiment in its model-training view, not as GenAI "Evaluations"
+    assert client.get_experiment(run.info.experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
