@@ -128,3 +128,22 @@ def collate_windows(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         TRAJECTORY: torch.tensor([int(it[TRAJECTORY]) for it in items], dtype=torch.long),
         STEP: torch.tensor([int(it[STEP]) for it in items], dtype=torch.long),
     }
+
+
+def check_observations(obs_spec: Mapping[str, Sequence[int]], obs: Mapping[str, Tensor], lead_dims: int, who: str,
+                       specs: Mapping[str, Sequence[int]] | None = None) -> None:
+    """Every key of ``obs_spec`` present in ``obs`` with shape (*lead, *spec), all keys sharing the same ``lead_dims``
+    leading dims; ``specs`` replaces a key's trailing shape (e.g. a cached camera's feature vector). Raises a
+    ``ValueError`` starting with ``who`` that names the key and both shapes."""
+    missing = sorted(set(obs_spec) - set(obs))
+    if missing:
+        raise ValueError(f"{who}: observation keys {missing} missing; got {sorted(obs)}")
+    lead = None
+    for k, spec in obs_spec.items():
+        spec = tuple((specs or {}).get(k, spec))
+        shape = tuple(obs[k].shape)
+        if len(shape) != lead_dims + len(spec) or shape[lead_dims:] != spec or (lead is not None and shape[:lead_dims] != lead):
+            dims = {1: "(B, ", 2: "(B, L, "}.get(lead_dims, f"({lead_dims} leading dims, ")
+            raise ValueError(f"{who}: observation {k!r} should have shape {dims}{', '.join(map(str, spec))})"
+                             f"{'' if lead is None else ' with leading dims ' + str(lead)}, got {shape}")
+        lead = shape[:lead_dims]

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from mtil.nn.backbone import BackboneConfig, SequenceBackbone, build_backbone
 from mtil.nn.encoders import EncoderConfig, ObservationEncoder, mlp
 from mtil.nn.history import WindowedBackbone, parse_history
+from mtil.batch import check_observations
 from mtil.normalize import Normalizer
 
 
@@ -63,21 +64,8 @@ class MTILPolicy(nn.Module):
     def check_obs(self, obs: Mapping[str, Tensor], lead_dims: int, cached: Collection[str] = ()) -> None:
         """Every key present with shape (*lead, *spec) (a camera in ``cached``: (*lead, feature_dim) features of
         its frozen backbone), and all keys sharing the same leading dims."""
-        missing = sorted(set(self.obs_spec) - set(obs))
-        if missing:
-            raise ValueError(f"MTILPolicy: observation keys {missing} missing; got {sorted(obs)}")
-        lead = None
-        for k, spec in self.obs_spec.items():
-            shape = tuple(obs[k].shape)
-            if k in cached:
-                spec = (self.encoder.images[k].feature_dim,)
-            if len(shape) != lead_dims + len(spec) or shape[lead_dims:] != spec or (lead is not None and shape[:lead_dims] != lead):
-                dims = "(B, L, " if lead_dims == 2 else "(B, "
-                raise ValueError(
-                    f"MTILPolicy: observation {k!r} should have shape {dims}{', '.join(map(str, spec))})"
-                    f"{'' if lead is None else ' with leading dims ' + str(lead)}, got {shape}"
-                )
-            lead = shape[:lead_dims]
+        check_observations(self.obs_spec, obs, lead_dims, "MTILPolicy",
+                           {k: (self.encoder.images[k].feature_dim,) for k in cached})
 
     # ------------------------------------------------------------------------------------------------- model
     def init_state(self, batch_size: int, device: torch.device | None = None) -> Any:

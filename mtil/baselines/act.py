@@ -15,8 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from mtil.baselines.common import ImageBackbone, WindowModule, WindowPolicy, check_window_obs
-from mtil.batch import ACTION, ACTION_VALID, OBS, WindowSpec
+from mtil.baselines.common import ImageBackbone, WindowModule, WindowPolicy
+from mtil.batch import ACTION, ACTION_VALID, OBS, WindowSpec, check_observations
 from mtil.nn.act import ACTNetwork, act_l1, kl_divergence
 from mtil.nn.encoders import EncoderConfig
 
@@ -62,7 +62,7 @@ class ACTPolicy(WindowPolicy):
 
     def loss(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """(L1 + kl_weight·KL, valid action entries, predicted chunk, target chunk, valid) in normalised units."""
-        check_window_obs(self.obs_spec, batch[OBS], 2, "ACTPolicy")
+        check_observations(self.obs_spec, batch[OBS], 2, "ACTPolicy")
         vectors, images = self.split({k: v[:, -1] for k, v in batch[OBS].items()})
         target = self.normalizer.normalize_action(batch[ACTION])
         valid = batch[ACTION_VALID]
@@ -76,7 +76,7 @@ class ACTPolicy(WindowPolicy):
     @torch.no_grad()
     def step(self, obs: Mapping[str, Tensor], state: Any, predict: bool = True) -> tuple[Tensor | None, Any]:
         """Markovian: the chunk (B, K, A) in environment units from the current observation, z = 0."""
-        check_window_obs(self.obs_spec, obs, 1, "ACTPolicy")
+        check_observations(self.obs_spec, obs, 1, "ACTPolicy")
         if not predict:
             return None, state
         vectors, images = self.split(obs)

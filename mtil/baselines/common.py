@@ -15,17 +15,6 @@ from mtil.nn.encoders import EncoderConfig, create_image_backbone, normalize_fra
 from mtil.normalize import Normalizer
 
 
-def check_window_obs(obs_spec: Mapping[str, Sequence[int]], obs: Mapping[str, Tensor], lead: int, who: str) -> None:
-    """Every key present, shaped (*lead dims, *spec)."""
-    missing = sorted(set(obs_spec) - set(obs))
-    if missing:
-        raise ValueError(f"{who}: observation keys {missing} missing; got {sorted(obs)}")
-    for k, spec in obs_spec.items():
-        shape = tuple(obs[k].shape)
-        if len(shape) != lead + len(spec) or shape[lead:] != tuple(spec):
-            raise ValueError(f"{who}: observation {k!r} should end in {tuple(spec)} after {lead} leading dims, got {shape}")
-
-
 class ImageBackbone(nn.Module):
     """Frames (N, 3, H, W) uint8 or [0, 1] float -> features of the configured backbone, on frames normalised
     with its own statistics (``ImageEncoder``'s backbone without its projection, chunking and caching). ``feature_map``: timm models return (N, C, h, w) maps (no global pooling), as ACT's

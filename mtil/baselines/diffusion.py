@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtil.baselines.common import ImageBackbone, WindowModule, WindowPolicy, check_window_obs
-from mtil.batch import ACTION, OBS, WindowSpec
+from mtil.baselines.common import ImageBackbone, WindowModule, WindowPolicy
+from mtil.batch import ACTION, OBS, WindowSpec, check_observations
 from mtil.nn.encoders import EncoderConfig
 from mtil.nn.unet1d import ConditionalUnet1D, SpatialSoftmax
 
@@ -111,7 +111,7 @@ class DiffusionPolicy(WindowPolicy):
 
     def loss(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, None, None, None]:
         """Epsilon-prediction MSE at random DDPM steps; ``generator`` fixes the noise (validation)."""
-        check_window_obs(self.obs_spec, batch[OBS], 2, "DiffusionPolicy")
+        check_observations(self.obs_spec, batch[OBS], 2, "DiffusionPolicy")
         actions = self.normalizer.normalize_action(batch[ACTION])  # (B, horizon, A)
         if actions.shape[1] != self.horizon:
             raise ValueError(f"DiffusionPolicy: window has {actions.shape[1]} actions, horizon is {self.horizon}")
@@ -147,7 +147,7 @@ class DiffusionPolicy(WindowPolicy):
     def step(self, obs: Mapping[str, Tensor], state: Any, predict: bool = True) -> tuple[Tensor | None, Any]:
         """state: {key: (B, obs_steps, ...)} the last observations. Returns the next ``n_action_steps`` actions
         (B, n_action_steps, A) in environment units when ``predict``."""
-        check_window_obs(self.obs_spec, obs, 1, "DiffusionPolicy")
+        check_observations(self.obs_spec, obs, 1, "DiffusionPolicy")
         if state is None:
             state = {k: v[:, None].expand(-1, self.obs_steps, *v.shape[1:]).clone() for k, v in obs.items()}
         else:
