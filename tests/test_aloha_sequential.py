@@ -62,6 +62,8 @@ def test_stage_tracker_keeps_the_order_and_names_the_first_mistake():
     t = seq.StageTracker()
     assert t.update(right, air) == 0 and t.reason() == "the left gripper never lifted the peg"  # right first: nothing
     t.update(left, air)
+    t.update(left | {frozenset(("peg", "table"))}, peg_at([0, 0.5, 0.01]))  # dragged along the table, still held
+    assert t.failure is None
     t.update({frozenset(("peg", "table"))}, peg_at([0, 0.5, 0.01]))
     assert t.stage == 1 and t.reason() == "dropped the peg after stage 1"
 

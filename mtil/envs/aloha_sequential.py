@@ -142,8 +142,8 @@ class StageTracker:
             self.stage = 4
         if self.failure is None and self.stage < 3 and (in_socket("b") or peg_touches("socket_b")):
             self.failure = "went to socket B before A"
-        if self.failure is None and 1 <= self.stage < 4 and on_table:
-            self.failure = f"dropped the peg after stage {self.stage}"
+        if self.failure is None and 1 <= self.stage < 4 and on_table and not (held["left"] or held["right"]):
+            self.failure = f"dropped the peg after stage {self.stage}"  # on the table and in no gripper
         self.history.append(self.stage)
         return self.stage
 
