@@ -89,18 +89,13 @@ def run_uri(ckpt: dict[str, Any]) -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or info.get("tracking_uri") or resolve_tracking_uri()
 
 
-def mlflow_run_info(ckpt: dict[str, Any], run_id: str) -> Any:
-    import mlflow
-
-    return mlflow.MlflowClient(run_uri(ckpt)).get_run(run_id).info
-
-
 def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, video: Path | None) -> str | None:
     """A child run of the training run (or a run in ``mtil_evaluate``) holding the summary."""
     import mlflow
 
     info = ckpt.get(CKPT_RUN_KEY) or {}
-    client = mlflow.MlflowClient(run_uri(ckpt))
+    uri = run_uri(ckpt)
+    client = mlflow.MlflowClient(uri)
     parent = info.get("run_id")
     if parent:
         exp_id = client.get_run(parent).info.experiment_id
@@ -135,6 +130,7 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, vide
     client.set_terminated(rid, "FINISHED" if not summary["errors"] else "FAILED")
     if parent and summary["completed"]:
         client.set_tag(parent, "mtil.last_eval_success_rate", f"{summary['success_rate']:.4f}")
+    print(f"run        {run.info.run_name} ({rid})\nopen       {ui_hint(uri, exp_id, rid)}")
     return rid
 
 
@@ -183,9 +179,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 print(f"warning: could not write the video ({type(e).__name__}: {e})")
         if not args.no_mlflow:
             summary["mlflow_run_id"] = log_to_mlflow(ckpt, summary, args, video)
-            run = mlflow_run_info(ckpt, summary["mlflow_run_id"])
-            print(f"run        {run.run_name} ({run.run_id})\n"
-                  f"open       {ui_hint(run_uri(ckpt), run.experiment_id, run.run_id)}")
     if args.output:
         write_json(args.output, summary)
     if summary["errors"]:

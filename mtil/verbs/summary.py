@@ -12,6 +12,8 @@ from __future__ import annotations
 import shlex
 from typing import Any
 
+from callbacks.checkpointing import best_epoch
+from callbacks.rollout import RolloutCallback
 from mtil.tracking import mlflow_logger, ui_hint
 
 
@@ -36,14 +38,12 @@ def fit_summary(trainer: Any) -> str:
     ckpt = trainer.checkpoint_callback
     best = getattr(ckpt, "best_model_path", "") if ckpt is not None else ""
     if best:
-        from callbacks.checkpointing import best_epoch
-
         score = ckpt.best_model_score
         lines.append(f"best       {ckpt.monitor} {float(score):.6g} at epoch {best_epoch(best)}: {best}" if score is not None
                      else f"best       {best}")
     elif ckpt is not None:
         lines.append(f"best       no checkpoint kept by {ckpt.monitor} (no validation ran); last: {ckpt.last_model_path or '-'}")
-    rollout = next((cb for cb in trainer.callbacks if hasattr(cb, "history") and hasattr(cb, "episodes")), None)
+    rollout = next((cb for cb in trainer.callbacks if isinstance(cb, RolloutCallback)), None)
     if rollout is not None and rollout.history:
         last = rollout.history[-1]
         text = f"rollouts   at the end (epoch {last['epoch']}): {success_text(last)}"
@@ -53,8 +53,8 @@ def fit_summary(trainer: Any) -> str:
             text += f"; best {top['success_rate']:.1%} at epoch {top['epoch']}"
         lines.append(text)
     if logger is not None:
-        lines.append(f"open       {ui_hint(logger.tracking_uri if hasattr(logger, 'tracking_uri') else logger._tracking_uri, logger.experiment_id, logger.run_id)}")
+        lines.append(f"open       {ui_hint(logger._tracking_uri, logger.experiment_id, logger.run_id)}")
     if best:
-        episodes = getattr(rollout, "episodes", 50) if rollout is not None else 50
+        episodes = rollout.episodes if rollout is not None else 50
         lines.append(f"evaluate   python -m mtil evaluate --ckpt_path {shlex.quote(best)} --episodes {max(episodes, 50)}")
     return "\n".join(lines)
