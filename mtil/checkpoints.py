@@ -30,8 +30,7 @@ from torch import nn
 from mtil.files import write_json, write_torch
 from mtil.nn.backbone import BackboneConfig
 from mtil.nn.encoders import EncoderConfig
-from mtil.tracking import CKPT_RUN_KEY
-from mtil.tracking import resolve_tracking_uri
+from mtil.tracking import CKPT_RUN_KEY, checkpoint_artifact_dir, resolve_tracking_uri
 
 RUN_ID_RE = re.compile(r"^[0-9a-f]{32}$")
 SAFE_CLASSES = [BackboneConfig, EncoderConfig]
@@ -179,13 +178,16 @@ def resolve_ckpt_path(value: str, root_dir: str | Path) -> Path:
             return local
         import mlflow
 
+        artifact = f"{checkpoint_artifact_dir('last.ckpt')}/last.ckpt"  # where the logger uploads it
         try:
             got = Path(mlflow.artifacts.download_artifacts(
-                run_id=value, artifact_path="last/last.ckpt", dst_path=str(root / value / "_download"),
+                run_id=value, artifact_path=artifact, dst_path=str(root / value / "_download"),
                 tracking_uri=resolve_tracking_uri(),
             ))
         except Exception as e:  # noqa: BLE001
-            raise FileNotFoundError(f"--ckpt_path {value}: MLflow run has no artifact last/last.ckpt at {resolve_tracking_uri()} ({first_line(e)})") from e
+            raise FileNotFoundError(f"--ckpt_path {value}: MLflow run has no artifact {artifact} at {resolve_tracking_uri()} "
+                                    f"({first_line(e)}; checkpoints are uploaded when a fit ends, or as written with "
+                                    "log_model: all)") from e
         load_checkpoint(got)  # refuse a file that cannot load safely before it takes the checkpoint's place
         shutil.move(str(got), local)
         return local

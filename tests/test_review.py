@@ -66,3 +66,17 @@ def test_the_run_records_its_dataset_and_system_metrics(workdir, monkeypatch):
     assert any(k.startswith("system/cpu_utilization") for k in client.get_run(run.info.run_id).data.metrics)
     # the UI opens the experiment in its model-training view, not as GenAI "Evaluations"
     assert client.get_experiment(run.info.experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
+
+
+def test_a_run_id_resumes_from_the_uploaded_last_checkpoint(workdir):
+    import shutil
+
+    from mtil.checkpoints import load_checkpoint, resolve_ckpt_path
+
+    cli_main(tiny_fit_args(epochs=1))
+    client = mlflow_client()
+    (run,) = client.search_runs([client.get_experiment_by_name("memory_cue").experiment_id])
+    rid, root = run.info.run_id, workdir / "checkpoints" / "memory_cue"
+    shutil.rmtree(root / rid)  # not on this disk any more: fetched from the run's artifacts
+    got = resolve_ckpt_path(rid, root)
+    assert got == root / rid / "last.ckpt" and load_checkpoint(got)["mtil_mlflow"]["run_id"] == rid
