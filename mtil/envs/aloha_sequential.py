@@ -20,7 +20,7 @@ ACT's peg and socket. ``env_state`` is the peg's pose (7: position, quaternion).
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -121,7 +121,6 @@ class StageTracker:
 
     stage: int = 0
     failure: str | None = None
-    history: list[int] = field(default_factory=list)
 
     def update(self, pairs: set[frozenset[str]], peg_pose: np.ndarray) -> int:
         def peg_touches(prefix: str) -> bool:
@@ -144,7 +143,6 @@ class StageTracker:
             self.failure = "went to socket B before A"
         if self.failure is None and 1 <= self.stage < 4 and on_table and not (held["left"] or held["right"]):
             self.failure = f"dropped the peg after stage {self.stage}"  # on the table and in no gripper
-        self.history.append(self.stage)
         return self.stage
 
     def reason(self) -> str | None:
