@@ -135,7 +135,9 @@ def test_crafted_checkpoint_never_runs_its_payload(workdir):
     staged = workdir / "stage" / "last.ckpt"
     staged.parent.mkdir()
     shutil.copy(bad, staged)
-    client.log_artifact(rid, str(staged), "last")
+    from mtil.tracking import checkpoint_artifact_dir
+
+    client.log_artifact(rid, str(staged), checkpoint_artifact_dir("last.ckpt"))  # where fit's logger puts it
     done = mtil(["evaluate", "--ckpt_path", rid, "--episodes", "1", "--no_mlflow"], workdir,
                 {"MLFLOW_TRACKING_URI": f"sqlite:///{workdir}/mlflow.db"})
     assert done.returncode != 0 and "refused" in done.stderr, done.stderr[-1500:]
