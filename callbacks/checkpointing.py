@@ -22,9 +22,10 @@ import lightning as L
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.trainer.states import TrainerFn
-from lightning.pytorch.utilities import rank_zero_only
+from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
-from mtil.checkpoints import AtomicCheckpointIO, pid_alive, write_run_marker
+from mtil.checkpoints import AtomicCheckpointIO, mark_dead_runs_killed, pid_alive, write_run_marker
+from mtil.models import log_policy_model
 from mtil.tracking import CKPT_RUN_KEY, checkpoint_artifact_dir, mlflow_logger
 
 
@@ -46,6 +47,7 @@ class RunCheckpoint(ModelCheckpoint):
         )
         self.root_dir = root_dir
         self._last_written_step: int | None = None
+        self.best_model_uri: str | None = None  # models:/<id> once the best checkpoint is logged as a model
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # the default: make it atomic and safe
@@ -55,10 +57,20 @@ class RunCheckpoint(ModelCheckpoint):
             run = logger.run_id if logger is not None else (trainer.logger.version if trainer.logger else "run")
             self.dirpath = os.path.join(self.root_dir, str(run))
         super().setup(trainer, pl_module, stage)
+        if stage == TrainerFn.FITTING and hasattr(logger, "fitting"):
+            logger.fitting = True  # MLflow steps = optimizer steps done, the `step` in the names written here
         if stage == TrainerFn.FITTING and trainer.is_global_zero:
             remove_stale_temporaries(Path(self.dirpath))
+            mark_dead_runs_killed(self.root_dir, keep=logger.run_id if logger else None)  # runs killed before (SIGKILL) no longer show RUNNING
             write_run_marker(self.dirpath, logger.run_id if logger else str(Path(self.dirpath).name),
-                             getattr(logger, "_run_name", None) if logger else None)
+                             getattr(logger, "_run_name", None) if logger else None,
+                             logger._tracking_uri if logger else None)
+
+    def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        super().teardown(trainer, pl_module, stage)
+        logger = mlflow_logger(trainer)
+        if hasattr(logger, "fitting"):
+            logger.fitting = False
 
     def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> dict[str, Any]:
         logger = mlflow_logger(trainer)
@@ -96,6 +108,23 @@ class RunCheckpoint(ModelCheckpoint):
             self._write_last(trainer)
 
     @rank_zero_only
+    def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """The best checkpoint as the run's MLflow model (``mtil.models``), when the logger logs models."""
+        logger = mlflow_logger(trainer)
+        if logger is None or not getattr(logger, "_log_model", False) or not self.best_model_path:
+            return
+        try:
+            score = float(self.best_model_score) if self.best_model_score is not None else None
+            step = best_step(self.best_model_path)
+            uri = log_policy_model(logger.experiment, logger.experiment_id, logger.run_id, self.best_model_path, score,
+                                   step if step is not None else trainer.global_step,
+                                   getattr(logger, "registered_model_name", None))
+            self.best_model_uri = uri
+        except Exception as e:  # noqa: BLE001 - the checkpoints are uploaded and kept either way
+            rank_zero_warn(f"could not log the best checkpoint as an MLflow model ({type(e).__name__}: {e}); "
+                           f"it is at {self.best_model_path}")
+
+    @rank_zero_only
     def _tag_best(self, trainer: L.Trainer) -> None:
         logger = mlflow_logger(trainer)
         if logger is None or not self.best_model_path or trainer.sanity_checking:
@@ -113,6 +142,12 @@ class RunCheckpoint(ModelCheckpoint):
 def best_epoch(path: str | Path) -> int | None:
     """The epoch a checkpoint's name records (``epoch042-step000123.ckpt`` -> 42), if it does."""
     m = re.search(r"epoch(\d+)", Path(path).name)
+    return int(m.group(1)) if m else None
+
+
+def best_step(path: str | Path) -> int | None:
+    """The optimizer step a checkpoint's name records (``epoch042-step000123.ckpt`` -> 123), if it does."""
+    m = re.search(r"step(\d+)", Path(path).name)
     return int(m.group(1)) if m else None
 
 

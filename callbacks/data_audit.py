@@ -14,7 +14,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from mtil.tracking import mlflow_logger
+from mtil.tracking import logger_step, mlflow_logger
 from mtil.batch import INDEX
 
 
@@ -42,7 +42,7 @@ class TrajectoryAudit(L.Callback):
         total = Counter(i for ids in per_rank for i in ids)
         metrics = {"data/trajectories": float(sum(total.values())), "data/duplicates": float(sum(c - 1 for c in total.values()))}
         for lg in trainer.loggers:
-            lg.log_metrics(metrics, step=trainer.global_step)
+            lg.log_metrics(metrics, step=logger_step(trainer))
         logger = mlflow_logger(trainer)
         if self.log_lists and logger is not None:
             logger.experiment.log_dict(logger.run_id, {"epoch": trainer.current_epoch, "ranks": per_rank},

@@ -18,7 +18,7 @@ from typing import Any
 import lightning as L
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
-from mtil.tracking import mlflow_logger
+from mtil.tracking import logger_step, mlflow_logger
 from mtil.rollout import AggregationConfig, check_env, episode_seeds, run_episodes_parallel, summarize
 from mtil.video import write_video
 
@@ -135,7 +135,7 @@ class RolloutCallback(L.Callback):
 
     def _log_metrics(self, trainer: L.Trainer, metrics: dict[str, float]) -> None:
         for logger in trainer.loggers:
-            logger.log_metrics(metrics, step=trainer.global_step)
+            logger.log_metrics(metrics, step=logger_step(trainer))
 
     def _log_video(self, trainer: L.Trainer, frames: list) -> None:
         logger = mlflow_logger(trainer)

@@ -12,6 +12,7 @@ import json
 import os
 import platform
 import subprocess
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from lightning.pytorch.cli import SaveConfigCallback
 
 from mtil.tracking import mark_training_experiment, mlflow_logger
 
+ACTIVE_TAG = "active_seconds"
 PACKAGES = ("mtil", "torch", "lightning", "torchmetrics", "mlflow", "timm", "numpy", "h5py", "gymnasium", "mujoco", "robosuite", "mamba-ssm")
 MAX_PARAM_LEN = 500
 
@@ -99,12 +101,32 @@ class MLflowSaveConfig(SaveConfigCallback):
         if dm is not None:
             log_dataset_input(logger, dm)
         self._monitor = start_system_metrics(logger)
+        self._active_before = float(logger.experiment.get_run(logger.run_id).data.tags.get(ACTIVE_TAG) or 0.0)
+        self._active_since = time.monotonic()
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._record_active_time(trainer)
 
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._record_active_time(trainer)
         self._stop_monitor()
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        self._record_active_time(trainer)
         self._stop_monitor()
+
+    def _record_active_time(self, trainer: L.Trainer) -> None:
+        """Tag ``active_seconds``: the seconds this run has spent fitting, summed over its attempts (up to the last
+        epoch of an attempt that was killed). MLflow's Duration runs from the first start to the last end, so it
+        also counts the time between a kill and its resume."""
+        logger = mlflow_logger(trainer)
+        since = getattr(self, "_active_since", None)
+        if logger is None or since is None or trainer.global_rank != 0:
+            return
+        try:
+            logger.experiment.set_tag(logger.run_id, ACTIVE_TAG, f"{self._active_before + time.monotonic() - since:.0f}")
+        except Exception:  # noqa: BLE001 - a bookkeeping tag must never fail the run
+            pass
 
     def _stop_monitor(self) -> None:
         monitor = getattr(self, "_monitor", None)

@@ -89,9 +89,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         return load_checkpoint(str(path).removeprefix("file://"))
 
 
-def write_run_marker(run_dir: str | Path, run_id: str, run_name: str | None) -> None:
-    """Record that a fit started in ``run_dir`` (so ``last`` finds it even before its first checkpoint)."""
-    marker = {"run_id": run_id, "run_name": run_name, "started": time.time(), "pid": os.getpid(), "host": socket.gethostname()}
+def write_run_marker(run_dir: str | Path, run_id: str, run_name: str | None, tracking_uri: str | None = None) -> None:
+    """Record that a fit started in ``run_dir`` (so ``last`` finds it even before its first checkpoint, and a run
+    whose process died can be told from one that is running)."""
+    marker = {"run_id": run_id, "run_name": run_name, "started": time.time(), "pid": os.getpid(), "host": socket.gethostname(),
+              "tracking_uri": tracking_uri}
     write_json(Path(run_dir) / RUN_MARKER, marker)
 
 
@@ -135,14 +137,11 @@ def newest_run(root: Path) -> Path:
     last = newest / "last.ckpt"
     if last.is_file():
         return last
-    try:
-        marker = json.loads((newest / RUN_MARKER).read_text())
-    except (OSError, ValueError):
-        marker = {}
+    marker = read_marker(newest)
     alive = process_alive(marker)
     state = "is still running" if alive else "was stopped"
     if not alive and marker.get("run_id"):
-        mark_killed(marker["run_id"])
+        mark_killed(marker["run_id"], marker.get("tracking_uri"), last_written(newest))
     older = sorted((d for d in runs if d is not newest and (d / "last.ckpt").is_file()), key=run_started)
     hint = f"; to resume the run before it, give --ckpt_path {older[-1].name}" if older else ""
     raise FileNotFoundError(
@@ -151,25 +150,78 @@ def newest_run(root: Path) -> Path:
     )
 
 
-def mark_killed(run_id: str) -> None:
-    """A run whose process is gone while MLflow still shows it RUNNING (SIGKILL, power loss) is set KILLED."""
+def mark_killed(run_id: str, tracking_uri: str | None = None, ended: float | None = None) -> bool:
+    """A run whose process is gone while MLflow still shows it RUNNING (SIGKILL, power loss) is set KILLED, ending
+    at ``ended`` (seconds since the epoch; e.g. when its directory was last written) or now. True when changed."""
     try:
         import mlflow
 
-        client = mlflow.MlflowClient(resolve_tracking_uri())
+        client = mlflow.MlflowClient(resolve_tracking_uri(tracking_uri))
         if client.get_run(run_id).info.status == "RUNNING":
-            client.set_terminated(run_id, "KILLED")
-    except Exception:  # noqa: BLE001 - best effort: the refusal below is what matters
+            client.set_terminated(run_id, "KILLED", end_time=int(ended * 1000) if ended else None)
+            return True
+    except Exception:  # noqa: BLE001 - best effort: what the caller does next matters more
         pass
+    return False
+
+
+def read_marker(run_dir: Path) -> dict[str, Any]:
+    try:
+        return dict(json.loads((run_dir / RUN_MARKER).read_text()))
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def run_dirs(root: Path) -> list[Path]:
+    """Run directories under ``root``: ``root`` itself, its children and grandchildren that hold a run marker or a
+    last.ckpt (``checkpoints/`` holds one folder per config, each one folder per run)."""
+    found = []
+    for d in [root, *root.glob("*"), *root.glob("*/*")]:
+        if d.is_dir() and ((d / RUN_MARKER).is_file() or (d / "last.ckpt").is_file()):
+            found.append(d)
+    return found
+
+
+def last_written(run_dir: Path) -> float:
+    """When anything in a run's directory was last written (its marker or a checkpoint)."""
+    return max((f.stat().st_mtime for f in run_dir.iterdir() if f.is_file()), default=time.time())
+
+
+def mark_dead_runs_killed(root: str | Path, keep: str | None = None) -> list[str]:
+    """Set KILLED every run under ``root`` (but ``keep``, the run being resumed) that MLflow shows RUNNING while
+    the process that ran it on this host is gone, ending when its directory was last written (so its Duration
+    is the time it ran). Called when a fit starts and by ``python -m mtil runs``. The ids it changed."""
+    changed = []
+    for d in run_dirs(Path(root)):
+        marker = read_marker(d)
+        rid = marker.get("run_id")
+        if rid and rid != keep and marker.get("host") == socket.gethostname() and not process_alive(marker):
+            if mark_killed(rid, marker.get("tracking_uri"), last_written(d)):
+                changed.append(rid)
+    return changed
 
 
 def resolve_ckpt_path(value: str, root_dir: str | Path) -> Path:
-    """``value`` as a file; ``last`` = the newest run's last.ckpt under ``root_dir`` (see ``newest_run``); a run
-    id = that run's last.ckpt, downloaded from MLflow when it is not on this disk."""
+    """``value`` as a file; an MLflow model folder (``mtil.models``) = its policy checkpoint; ``models:/...`` or
+    ``runs:/...`` = that, fetched under ``root_dir/_models/``; ``last`` = the newest run's last.ckpt under
+    ``root_dir`` (see ``newest_run``); a run id = that run's last.ckpt, downloaded from MLflow when it is not on
+    this disk."""
     root = Path(root_dir)
     path = Path(value)
     if path.is_file():
         return path
+    if path.is_dir() and (path / "MLmodel").is_file():
+        return model_dir_checkpoint(path)
+    if value.startswith(("models:/", "runs:/")):
+        import mlflow
+
+        dst = root / "_models" / re.sub(r"[^\w.-]+", "_", value.split(":/", 1)[1]).strip("_")
+        try:
+            got = Path(mlflow.artifacts.download_artifacts(artifact_uri=value, dst_path=str(dst),
+                                                           tracking_uri=resolve_tracking_uri()))
+        except Exception as e:  # noqa: BLE001
+            raise FileNotFoundError(f"--ckpt_path {value}: cannot fetch it from {resolve_tracking_uri()} ({first_line(e)})") from e
+        return got if got.is_file() else model_dir_checkpoint(got)
     if value == "last":
         return newest_run(root)
     if RUN_ID_RE.match(value):
@@ -191,7 +243,22 @@ def resolve_ckpt_path(value: str, root_dir: str | Path) -> Path:
         load_checkpoint(got)  # refuse a file that cannot load safely before it takes the checkpoint's place
         shutil.move(str(got), local)
         return local
-    raise FileNotFoundError(f"--ckpt_path {value!r}: no such file, and not 'last' or an MLflow run id")
+    raise FileNotFoundError(f"--ckpt_path {value!r}: no such file, and not 'last', an MLflow run id, a model folder or "
+                            "a models:/ or runs:/ URI")
+
+
+def model_dir_checkpoint(model_dir: Path) -> Path:
+    """The checkpoint inside an MLflow model folder written by ``mtil.models`` (flavor ``mtil`` in ``MLmodel``)."""
+    import yaml
+
+    try:
+        flavor = yaml.safe_load((model_dir / "MLmodel").read_text())["flavors"]["mtil"]
+        path = model_dir / flavor["policy"]
+    except (OSError, KeyError, TypeError, yaml.YAMLError) as e:
+        raise FileNotFoundError(f"{model_dir}: not an MTIL model folder (no 'mtil' flavor in its MLmodel: {e!r})") from e
+    if not path.is_file():
+        raise FileNotFoundError(f"{model_dir}: its MLmodel names {flavor['policy']}, which is not there")
+    return path
 
 
 def run_info(path: str | Path) -> dict[str, Any]:

@@ -18,6 +18,7 @@ VERBS = {
     "evaluate": ("mtil.verbs.evaluate", "closed-loop rollouts of a checkpoint: python -m mtil evaluate --ckpt_path PATH --episodes 50"),
     "generate": ("mtil.verbs.generate", "scripted demonstrations: python -m mtil generate {act,robomimic} --task TASK --episodes N --out PATH"),
     "lifelong": ("mtil.verbs.lifelong", "LIBERO's lifelong protocol (EWC / sequential; FWT, NBT, AUC): python -m mtil lifelong --config conf/libero_long.yaml"),
+    "runs": ("mtil.verbs.runs", "the fits under a checkpoint root (status, epochs, best val/loss): python -m mtil runs"),
     "export-shards": ("mtil.verbs.export_shards", "a config's trajectories as WebDataset shards: python -m mtil export-shards --config C --out DIR"),
 }
 

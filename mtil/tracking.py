@@ -9,7 +9,9 @@ stops with the command that upgrades it); run names
 come from the config and the time (``run_name_for``), never from the seeded ``random``; checkpoints are uploaded
 under ``checkpoints/`` when the fit ends (the best two and ``last`` by default, every one as it is written with
 ``log_model: all``); a resumed run keeps one value per (metric, step), so
-its history equals an uninterrupted run's; a changed hyper-parameter on resume is recorded as a tag instead of
+its history equals an uninterrupted run's; while fitting, a metric's MLflow step is the number of optimizer steps
+done when it was measured (Lightning hands loggers the 0-based index of the last batch trained), the number the
+checkpoint names carry (``epoch067-step000804.ckpt`` and its ``val/loss`` both at step 804); a changed hyper-parameter on resume is recorded as a tag instead of
 being refused by MLflow halfway; and a failed resume leaves a FINISHED run FINISHED.
 """
 
@@ -97,6 +99,16 @@ def mark_training_experiment(client: Any, experiment_id: str) -> None:
         client.set_experiment_tag(experiment_id, key, "custom_model_development")
 
 
+def logger_step(trainer: L.Trainer) -> int:
+    """The step to give ``Logger.log_metrics`` now, in Lightning's own convention: while fitting, the index of the
+    last batch trained (one less than ``global_step``, the optimizer steps done); otherwise ``global_step``. Callbacks
+    that log by hand use it, so that their metrics line up with Lightning's in every logger."""
+    from lightning.pytorch.trainer.states import TrainerFn
+
+    fitting = getattr(getattr(trainer, "state", None), "fn", None) == TrainerFn.FITTING
+    return trainer.global_step - 1 if fitting else trainer.global_step
+
+
 def mlflow_logger(trainer: L.Trainer) -> MLFlowLogger | None:
     """The trainer's MLflow logger, if it has one."""
     return next((lg for lg in trainer.loggers if isinstance(lg, MLFlowLogger)), None)
@@ -113,6 +125,8 @@ class MTILMLFlowLogger(MLFlowLogger):
             every checkpoint as it is written (hundreds of MB per epoch for an image policy); False none.
         run_id: continue this run instead of starting one (set by ``--ckpt_path`` on resume).
         tags: extra run tags.
+        registered_model_name: also register the best policy (``mtil.models``) as a new version of this model
+            in the Model registry (the tracking store's, or ``$MLFLOW_REGISTRY_URI``); None: log it, do not register.
     """
 
     def __init__(
@@ -124,6 +138,7 @@ class MTILMLFlowLogger(MLFlowLogger):
         run_id: str | None = None,
         tags: dict[str, str] | None = None,
         artifact_location: str | None = None,
+        registered_model_name: str | None = None,
     ) -> None:
         uri = resolve_tracking_uri(tracking_uri)
         prepare_store(uri)
@@ -132,9 +147,11 @@ class MTILMLFlowLogger(MLFlowLogger):
             tracking_uri=uri, log_model=log_model, run_id=run_id, tags=tags, artifact_location=artifact_location,
         )
         self.resumed = run_id is not None
+        self.registered_model_name = registered_model_name
         self.keeps_one_value_per_step = True  # the checkpoint callback may send epoch metrics early (see there)
         self._seen: dict[tuple[str, int], float] | None = None  # (key, step) -> value already in the run
         self._status_before: str | None = None
+        self.fitting = False  # set by RunCheckpoint while a fit runs: steps are then shifted to optimizer steps done
 
     @property
     def tracking_uri(self) -> str:
@@ -154,8 +171,9 @@ class MTILMLFlowLogger(MLFlowLogger):
     def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
         """One value per (key, step): a value the run already holds (logged before an interruption, or twice by
         the checkpoint callback) is not logged again. A resumed value that differs from the stored one is
-        reported, except for timing metrics."""
-        seen, at = self._history(), int(step or 0)
+        reported, except for timing metrics. While fitting, ``step`` (Lightning's 0-based index of the last batch
+        trained) is stored + 1: the optimizer steps done, as in the checkpoint names."""
+        seen, at = self._history(), int(step or 0) + (1 if self.fitting else 0)
         fresh: dict[str, float] = {}
         for key, value in metrics.items():
             value = float(value.item()) if hasattr(value, "item") else value
@@ -168,7 +186,7 @@ class MTILMLFlowLogger(MLFlowLogger):
                 warnings.warn(f"MLflow run {self.run_id}: {key} at step {at} was {old} before the resume and is {value} "
                               "now; the first value is kept (the resume is not exact)", stacklevel=2)
         if fresh:
-            super().log_metrics(fresh, step)
+            super().log_metrics(fresh, at)
 
     # ------------------------------------------------------------------------------------ hyper-parameters
     def log_hyperparams(self, params: Any) -> None:

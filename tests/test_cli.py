@@ -47,7 +47,8 @@ def test_fit_logs_run_and_resume_continues_it(workdir):
     assert run2.info.run_id == rid and run2.info.status == "FINISHED"
     steps_after = [m.step for m in client.get_metric_history(rid, "val/loss")]
     assert len(steps_after) == 4 and steps_after[:2] == steps_before and steps_after[2] > steps_before[-1]
-    assert torch.load(ckpt_dir / "last.ckpt", weights_only=False)["global_step"] == 2 * steps_before[-1] + 2
+    # metric steps are optimizer steps done: two more epochs of as many steps double it
+    assert torch.load(ckpt_dir / "last.ckpt", weights_only=False)["global_step"] == 2 * steps_before[-1]
 
     # resuming by MLflow run id works too
     cli_main(tiny_fit_args(epochs=5, extra=["--ckpt_path", rid]))
@@ -109,7 +110,10 @@ def test_interrupted_then_resumed_equals_uninterrupted(workdir):
     client = mlflow_client()
     h_full, dup_full = metric_history(client, full.parent.name)
     h_resumed, dup_resumed = metric_history(client, resumed.parent.name)
-    assert h_full == h_resumed and not dup_resumed and not dup_full
+    # best/val_loss is logged with the best model at the end of each fit: the finished 2-epoch fit logged one more
+    fit_end = {t for t in h_resumed if t[0] == "best/val_loss" and t not in h_full}
+    assert len(fit_end) == 1 and {t for t in h_full if t[0] == "best/val_loss"} <= h_resumed
+    assert h_full == h_resumed - fit_end and not dup_resumed and not dup_full
     assert any(k == "train/loss_step" for k, _, _ in h_full)
 
 

@@ -15,7 +15,8 @@ ROLLOUTS = ["--trainer.callbacks.every_n_epochs", "1", "--trainer.callbacks.epis
 
 def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
     cli_main(tiny_fit_args(epochs=2, extra=ROLLOUTS))
-    tail = capsys.readouterr().out.strip().splitlines()[-15:]
+    capsys_out = capsys.readouterr().out.strip().splitlines()
+    tail = capsys_out[-15:]
     text = "\n".join(tail)
     (run,) = mlflow_client().search_runs([mlflow_client().get_experiment_by_name("memory_cue").experiment_id])
     rid, name = run.info.run_id, run.info.run_name
@@ -30,6 +31,16 @@ def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
     assert f"open       mlflow ui --backend-store-uri sqlite:///{workdir}/mlflow.db, then " \
            f"http://127.0.0.1:5000/#/experiments/{run.info.experiment_id}/runs/{rid}?workflowType=machine_learning" in text
     assert f"evaluate   python -m mtil evaluate --ckpt_path {best.group(3)} --episodes 50" in text
+    # after its first steps the fit said what the whole of it would take
+    out = "\n".join(capsys_out)
+    pace = re.search(r"pace       ([\d.e-]+) s/step on cpu \(\d+ threads\) over 5 steps: an epoch \(3 steps\) ~ \d+ s, 1 epoch ~", out)
+    assert pace and float(pace.group(1)) > 0 and run.data.tags["eta_at_start"].startswith(pace.group(1)), out[-2000:]
+    # steps agree: the best checkpoint's name, its val/loss and the rollouts of the same epoch share one step
+    step = int(re.search(r"step(\d+)", best.group(3)).group(1))
+    val = {m.step: m.value for m in mlflow_client().get_metric_history(rid, "val/loss")}
+    assert abs(val[step] - float(best.group(1))) < 1e-4, (step, val)
+    assert {m.step for m in mlflow_client().get_metric_history(rid, "rollout/success_rate")} == set(val)
+    assert min(m.step for m in mlflow_client().get_metric_history(rid, "lr")) >= 1  # after the first optimizer step
 
 
 def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):
@@ -80,3 +91,68 @@ def test_a_run_id_resumes_from_the_uploaded_last_checkpoint(workdir):
     shutil.rmtree(root / rid)  # not on this disk any more: fetched from the run's artifacts
     got = resolve_ckpt_path(rid, root)
     assert got == root / rid / "last.ckpt" and load_checkpoint(got)["mtil_mlflow"]["run_id"] == rid
+
+
+def test_the_best_policy_is_an_mlflow_model_loadable_in_one_line_and_registered(workdir, capsys):
+    import torch
+
+    from mtil.checkpoints import load_checkpoint
+    from mtil.models import load_policy
+    from mtil.verbs import evaluate
+
+    cli_main(tiny_fit_args(epochs=2, extra=["--trainer.logger.init_args.registered_model_name", "memory-policy"]))
+    out = capsys.readouterr().out
+    client = mlflow_client()
+    exp = client.get_experiment_by_name("memory_cue").experiment_id
+    (run,) = client.search_runs([exp])
+    (model,) = client.search_logged_models([exp])
+    assert model.name == "policy" and str(model.status) == "READY", model.status
+    assert model.source_run_id == run.info.run_id and run.data.tags["best_model"] == f"models:/{model.model_id}"
+    assert abs(model.metrics[0].value - float(run.data.tags["best_val_loss"])) < 1e-5  # on the Models tab
+    assert f"model      models:/{model.model_id}: from mtil.models import load_policy" in out
+    # the one-liner: weights only, the best checkpoint's weights, without the optimizer state
+    policy = load_policy(f"models:/{model.model_id}")
+    best = load_checkpoint(run.data.tags["best_checkpoint_local"])
+    want = {k[len("policy."):]: v for k, v in best["state_dict"].items() if k.startswith("policy.")}
+    got = policy.state_dict()
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want) and not policy.training
+    # registered: version 1 of the named model, pointing at this run's model; evaluate takes the registry URI
+    (version,) = client.search_model_versions("name='memory-policy'")
+    assert int(version.version) == 1 and version.run_id == run.info.run_id and version.source == f"models:/{model.model_id}"
+    summary = evaluate.main(["--ckpt_path", "models:/memory-policy/1", "--episodes", "2", "--no_mlflow",
+                             "--checkpoint_root", "checkpoints/memory_cue"])
+    assert summary["completed"] == 2
+    (stored,) = list(Path(workdir).glob("checkpoints/memory_cue/_models/*/policy.ckpt"))  # fetched for evaluate
+    assert "optimizer_states" not in load_checkpoint(stored) and "state_dict" in load_checkpoint(stored)
+
+
+def test_runs_lists_fits_and_marks_a_killed_run_killed(workdir, capsys):
+    import subprocess
+    import sys
+
+    from mtil.checkpoints import write_run_marker
+    from mtil.verbs import runs
+
+    cli_main(tiny_fit_args(epochs=1))
+    client = mlflow_client()
+    exp = client.get_experiment_by_name("memory_cue").experiment_id
+    (done,) = client.search_runs([exp])
+    # a fit that was kill -9'd: MLflow still says RUNNING, its marker names a process that is gone
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    killed = client.create_run(exp, run_name="memory-killed").info.run_id
+    write_run_marker(workdir / "checkpoints" / "memory_cue" / killed, killed, "memory-killed",
+                     f"sqlite:///{workdir}/mlflow.db")
+    marker = workdir / "checkpoints" / "memory_cue" / killed / "run.json"
+    marker.write_text(marker.read_text().replace(f'"pid": {__import__("os").getpid()}', f'"pid": {dead.pid}'))
+    capsys.readouterr()
+    rows = runs.main([])
+    text = capsys.readouterr().out
+    by_id = {r["run_id"]: r for r in rows}
+    assert by_id[killed]["status"] == "KILLED" and client.get_run(killed).info.status == "KILLED"
+    assert client.get_run(killed).info.end_time is not None
+    assert by_id[done.info.run_id]["status"] == "FINISHED" and by_id[done.info.run_id]["epoch"] == 1
+    assert by_id[done.info.run_id]["best"].startswith(done.data.tags["best_val_loss"])
+    assert rows[0]["run_id"] == killed  # newest first
+    assert f"set KILLED (their process is gone): {killed}" in text and "memory-killed" in text
+    assert int(client.get_run(done.info.run_id).data.tags["active_seconds"]) >= 0

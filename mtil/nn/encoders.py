@@ -18,6 +18,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
+from mtil.nn.pretrained import load_pretrained, skipping
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -31,7 +33,10 @@ class EncoderConfig:
     Cameras:
         image_backbone: ``small_cnn`` (trains quickly on a CPU) or any timm model name, e.g. ``resnet18`` or
             ``vit_small_patch14_dinov2``.
-        pretrained: load the timm weights (needs them downloaded or cached; tests use False).
+        pretrained: load the timm weights: from ``weights``, else timm's local caches, else the hub when it
+            answers; offline and with no copy, start-up stops within seconds saying so (``mtil.nn.pretrained``).
+        weights: a local state-dict file or a folder holding one (a Hugging Face hub-cache layout works), checked
+            key by key and shape by shape; implies pretrained weights (and ``norm: auto`` -> ``frozen_bn``).
         frozen: keep the image backbone fixed (runs under no_grad, in eval mode).
         image_features: size of each camera's projected feature.
         share_image_encoder: one backbone for all cameras (as ACT does) or one per camera.
@@ -48,6 +53,7 @@ class EncoderConfig:
     lowdim_layers: int = 2
     image_backbone: str = "small_cnn"
     pretrained: bool = False
+    weights: str | None = None
     frozen: bool = False
     image_features: int = 256
     share_image_encoder: bool = True
@@ -67,7 +73,7 @@ class EncoderConfig:
 
     @property
     def resolved_norm(self) -> str:
-        return ("frozen_bn" if self.pretrained else "group") if self.norm == "auto" else self.norm
+        return ("frozen_bn" if self.pretrained or self.weights else "group") if self.norm == "auto" else self.norm
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int, layers: int) -> nn.Sequential:
@@ -133,8 +139,12 @@ def create_image_backbone(cfg: EncoderConfig) -> tuple[nn.Module, int, tuple[flo
         return net, net.num_features, net.mean, net.std
     import timm  # heavy import, only when a timm model is asked for
 
-    # num_classes=0 gives pooled features; weights come from timm's hub cache when pretrained=True.
-    net = timm.create_model(cfg.image_backbone, pretrained=cfg.pretrained, num_classes=0, **cfg.timm_kwargs)
+    # num_classes=0 gives pooled features; pretrained weights from a local file or cache (mtil.nn.pretrained),
+    # downloaded by timm only when there is none and the hub answers
+    net = timm.create_model(cfg.image_backbone, pretrained=False, num_classes=0, **cfg.timm_kwargs)
+    if (cfg.pretrained or cfg.weights) and not load_pretrained(net, cfg.image_backbone, cfg.weights, cfg.pretrained) \
+            and not skipping():
+        net = timm.create_model(cfg.image_backbone, pretrained=True, num_classes=0, **cfg.timm_kwargs)
     net = replace_batch_norms(net, cfg.resolved_norm)
     pcfg = getattr(net, "pretrained_cfg", {}) or {}
     mean = tuple(pcfg.get("mean", IMAGENET_MEAN))

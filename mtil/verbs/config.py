@@ -27,6 +27,7 @@ from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningCLI
 
 from callbacks.checkpointing import RunCheckpoint
+from callbacks.eta import FitETA
 from callbacks.run_metadata import MLflowSaveConfig
 from mtil.checkpoints import SAFE_CLASSES, check_compatible, load_checkpoint, resolve_ckpt_path
 from mtil.lifelong.config import LifelongConfig
@@ -92,6 +93,11 @@ class MTILCLI(LightningCLI):
         if self.subcommand == "fit" and mlflow and not logger.init_args.get("run_id") and not logger.init_args.get("run_name"):
             logger.init_args.run_name = run_name_for(self.run_stem)  # what ran and when, not a seeded random name
 
+    def before_fit(self) -> None:
+        self._check_ckpt()
+        if not any(isinstance(cb, FitETA) for cb in self.trainer.callbacks):
+            self.trainer.callbacks.append(FitETA())  # a line with the whole fit's estimated time after 5 steps
+
     def after_fit(self) -> None:
         if self.trainer.is_global_zero:
             from mtil.verbs.summary import fit_summary
@@ -103,7 +109,7 @@ class MTILCLI(LightningCLI):
         if ckpt:
             check_compatible(ckpt, self.model)
 
-    before_fit = before_validate = before_test = before_predict = _check_ckpt
+    before_validate = before_test = before_predict = _check_ckpt
 
 
 def continue_run(ckpt_path: str, logger_args: Namespace) -> None:
@@ -213,6 +219,10 @@ def cli_main(args: list[str] | None = None, run: bool = True, verb_arguments: Ve
             except ArgumentError as inner:
                 message = str(inner)
         raise SystemExit(short_error(f"python -m mtil {argv[0] if argv else ''}".strip(), message)) from None
+    except ValueError as e:  # a class that refused its arguments while being built (jsonargparse's wrapping)
+        if "Does not validate against any of the Union subtypes" not in str(e):
+            raise
+        raise SystemExit(short_error(f"python -m mtil {argv[0] if argv else ''}".strip(), str(e))) from None
 
 
 def config_stem(argv: list[str]) -> str:
@@ -228,7 +238,7 @@ def config_stem(argv: list[str]) -> str:
 def short_error(prog: str, message: str) -> str:
     """jsonargparse's message cut to its informative lines, with the nearest valid key for an unknown one."""
     lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
-    keep = [ln for ln in lines if not ln.startswith(("Subtypes:", "Given value type:", "- Expected a <class 'NoneType'>", "Errors:"))
+    keep = [ln for ln in lines if not ln.startswith(("Subtypes:", "Given value type:", "Given value:", "- Expected a <class 'NoneType'>", "Errors:"))
             and "Does not validate against any of the Union subtypes" not in ln]
     # nested 'Parser key "model": ... Parser key "lr": <problem>' -> 'model.lr: <problem>' (the key as it is typed)
     nested = [re.fullmatch(r'(?:- )?Parser key "([\w.]+)":', ln) for ln in keep]
@@ -237,6 +247,7 @@ def short_error(prog: str, message: str) -> str:
         rest = [ln for ln, m in zip(keep, nested) if m is None and not ln.startswith("- Problem with given class_path")]
         keep = [f"{key}: {rest[0]}" if rest else key, *rest[1:]]
     hint = nearest_key_hint(message)
+    keep = [ln[2:] if ln.startswith("- ") else ln for ln in keep]
     return "\n".join([f"error: {prog}: {keep[0] if keep else message}", *("  " + ln for ln in keep[1:6]), *([hint] if hint else [])])
 
 

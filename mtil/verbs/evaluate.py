@@ -21,6 +21,7 @@ import yaml
 from datamodules.base import instantiate
 from mtil.checkpoints import SAFE_CLASSES, load_checkpoint, resolve_ckpt_path
 from mtil.files import write_json
+from mtil.nn.pretrained import skip_pretrained
 from mtil.baselines import module_class
 from mtil.rollout import control_aggregation, episode_seeds, run_episodes_parallel, summarize
 from mtil.tracking import CKPT_RUN_KEY, resolve_tracking_uri, ui_hint
@@ -152,7 +153,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     factory = dm.env_factory()
     if factory is None:
         raise SystemExit(f"error: {type(dm).__name__} (from {path}) has no simulator to evaluate in")
-    with torch.serialization.safe_globals(SAFE_CLASSES):  # loaded once above already, refused if unsafe
+    # refused above if unsafe; pretrained backbone weights are not fetched: the checkpoint's state dict has them
+    with torch.serialization.safe_globals(SAFE_CLASSES), skip_pretrained():
         module = module_class(ckpt, str(path)).load_from_checkpoint(path, map_location="cpu", weights_only=True)
     agg = control_aggregation(module.policy)  # the policy's own, with what the command line gives on top
     if args.aggregation:  # a mode given here brings its own query_every (default K)

@@ -1,7 +1,8 @@
 """The few lines a run ends with: which run, how good, where it is, and how to look at it.
 
-    run        memory-20261213-171500-3fa2 (5f0c...), experiment memory_cue: FINISHED after 80 epochs
+    run        memory-20261213-171500-3fa2 (5f0c...), experiment memory_cue: finished after 80 epochs (912 s fitting)
     best       val/loss 0.0123 at epoch 67: checkpoints/memory_cue/5f0c.../epoch067-step000804.ckpt
+    model      models:/m-7d1e...: from mtil.models import load_policy; policy = load_policy('models:/m-7d1e...')
     rollouts   at the end (epoch 79): 96.0% success (95% CI 86.5-98.9%) over 50 episodes; best 98.0% at epoch 49
     open       mlflow ui --backend-store-uri sqlite:////work/mlflow.db, then http://127.0.0.1:5000/#/experiments/1/runs/5f0c...
     evaluate   python -m mtil evaluate --ckpt_path checkpoints/memory_cue/5f0c.../epoch067-step000804.ckpt --episodes 50
@@ -32,9 +33,12 @@ def fit_summary(trainer: Any) -> str:
     epochs = trainer.current_epoch  # epochs completed, once fit has ended
     status = "stopped early" if trainer.max_epochs and 0 < epochs < trainer.max_epochs else "finished"
     if logger is not None:
-        name = getattr(logger, "_run_name", None) or logger.experiment.get_run(logger.run_id).info.run_name
+        run = logger.experiment.get_run(logger.run_id)
+        name = getattr(logger, "_run_name", None) or run.info.run_name
         exp = logger.experiment.get_experiment(logger.experiment_id).name
-        lines.append(f"run        {name} ({logger.run_id}), experiment {exp}: {status} after {epochs} epoch{'s' if epochs != 1 else ''}")
+        active = run.data.tags.get("active_seconds")
+        took = f" ({int(active)} s fitting)" if active else ""
+        lines.append(f"run        {name} ({logger.run_id}), experiment {exp}: {status} after {epochs} epoch{'s' if epochs != 1 else ''}{took}")
     ckpt = trainer.checkpoint_callback
     best = getattr(ckpt, "best_model_path", "") if ckpt is not None else ""
     if best:
@@ -52,6 +56,9 @@ def fit_summary(trainer: Any) -> str:
             top = max(done, key=lambda h: h["success_rate"])
             text += f"; best {top['success_rate']:.1%} at epoch {top['epoch']}"
         lines.append(text)
+    uri = getattr(ckpt, "best_model_uri", None)
+    if uri:
+        lines.append(f"model      {uri}: from mtil.models import load_policy; policy = load_policy({uri!r})")
     if logger is not None:
         lines.append(f"open       {ui_hint(logger._tracking_uri, logger.experiment_id, logger.run_id)}")
     if best:

@@ -1,0 +1,82 @@
+"""``FitETA``: after a fit's first training steps, one line with its pace and how long the whole fit will take.
+
+    pace       4.20 s/step on cpu (2 threads) over 5 steps: an epoch (492 steps) ~ 34 min, 500 epochs ~ 11.9 days
+               (training steps only; validation and rollouts come on top)
+
+Lightning's progress bar shows the rate and the time left in the current epoch; this says what the whole run
+costs before one waits for it, which on a CPU can be weeks. ``python -m mtil fit`` adds it to every fit; the
+estimate is also the run's tag ``eta_at_start``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities import rank_zero_only
+
+from mtil.tracking import mlflow_logger
+
+
+def duration(seconds: float) -> str:
+    """A human length of time: '42 s', '34 min', '5.2 h', '11.9 days'."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 90 * 60:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
+
+
+class FitETA(Callback):
+    """Times training steps after the first ``skip`` (which pay for warm-up): ``steps`` of them, or as many as
+    ``max_wait_s`` allows (at least one), then prints the estimate."""
+
+    def __init__(self, steps: int = 5, skip: int = 1, max_wait_s: float = 60.0) -> None:
+        self.steps, self.skip, self.max_wait_s = steps, skip, max_wait_s
+        self._seen = 0
+        self._t0: float | None = None
+        self.estimate: dict[str, Any] | None = None
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        if self.estimate is not None:
+            return
+        self._seen += 1
+        if self._seen == self.skip:
+            self._t0 = time.monotonic()
+        elif self._t0 is not None:
+            timed, spent = self._seen - self.skip, time.monotonic() - self._t0
+            if timed >= self.steps or spent >= self.max_wait_s:  # slow steps: say it after a minute
+                self._report(trainer, pl_module, spent / timed, timed)
+
+    @rank_zero_only
+    def _report(self, trainer: L.Trainer, pl_module: L.LightningModule, per_step: float, timed: int) -> None:
+        per_epoch_steps = trainer.num_training_batches if isinstance(trainer.num_training_batches, int) else None
+        device = pl_module.device.type
+        where = f"{device} ({torch.get_num_threads()} threads)" if device == "cpu" else device
+        text = f"pace       {per_step:.3g} s/step on {where} over {timed} step{'s' if timed != 1 else ''}"
+        self.estimate = {"seconds_per_step": per_step}
+        if per_epoch_steps:
+            epoch_s = per_step * per_epoch_steps
+            text += f": an epoch ({per_epoch_steps} steps) ~ {duration(epoch_s)}"
+            epochs = trainer.max_epochs if trainer.max_epochs and trainer.max_epochs > 0 else None
+            if epochs:
+                left = epochs - trainer.current_epoch
+                total = epoch_s * left
+                if trainer.max_steps and trainer.max_steps > 0:
+                    total = min(total, per_step * max(trainer.max_steps - trainer.global_step, 0))
+                text += f", {left} epoch{'s' if left != 1 else ''} ~ {duration(total)}"
+                self.estimate["seconds_to_finish"] = total
+        text += "\n           (training steps only; validation and rollouts come on top)"
+        print(text, flush=True)
+        logger = mlflow_logger(trainer)
+        if logger is not None:
+            try:
+                logger.experiment.set_tag(logger.run_id, "eta_at_start", text.splitlines()[0][11:])
+            except Exception:  # noqa: BLE001 - an estimate must never fail the run
+                pass
