@@ -22,9 +22,8 @@ class ImageBackbone(nn.Module):
 
     def __init__(self, cfg: EncoderConfig, feature_map: bool = True) -> None:
         super().__init__()
-        if feature_map and cfg.image_backbone != "small_cnn":
-            cfg = EncoderConfig(**{**vars(cfg), "timm_kwargs": {"global_pool": "", **cfg.timm_kwargs}})
-        self.net, self.channels, mean, std = create_image_backbone(cfg)
+        # the small CNN stays a vector (its 4x4 grid) here, as the baselines were measured with
+        self.net, self.channels, mean, std = create_image_backbone(cfg, feature_map=feature_map and cfg.image_backbone != "small_cnn")
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         self.frozen = cfg.frozen

@@ -26,7 +26,8 @@ from torch import Tensor, nn
 from mtil.baselines.common import ImageBackbone, WindowModule, WindowPolicy
 from mtil.batch import ACTION, OBS, WindowSpec, check_observations
 from mtil.nn.encoders import EncoderConfig
-from mtil.nn.unet1d import ConditionalUnet1D, SpatialSoftmax
+from mtil.nn.encoders import SpatialSoftmax
+from mtil.nn.unet1d import ConditionalUnet1D
 
 
 def make_scheduler(kind: str, train_steps: int) -> Any:

@@ -47,6 +47,10 @@ class EncoderConfig:
             statistics over the batch's valid frames; not with ``checkpointing``, which would update them twice);
             ``auto``: ``frozen_bn`` for pretrained weights, else ``group``.
         timm_kwargs: extra keyword arguments for ``timm.create_model`` (e.g. ``{"dynamic_img_size": true}``).
+        pool: how a backbone's feature map becomes a vector: ``avg`` (global average; the small CNN's 4x4 grid)
+            or ``spatial_softmax`` (``keypoints`` expected (x, y) positions, robomimic's visual core).
+        crop: (H, W) random crop of every frame in training, centre crop in evaluation and rollouts (robomimic:
+            84x84 frames cropped to 76x76); None: frames as they come.
     """
 
     lowdim_hidden: int = 256
@@ -61,8 +65,15 @@ class EncoderConfig:
     checkpointing: bool = False
     norm: Literal["auto", "frozen_bn", "group", "batch"] = "auto"
     timm_kwargs: dict[str, Any] = field(default_factory=dict)
+    pool: Literal["avg", "spatial_softmax"] = "avg"
+    keypoints: int = 32
+    crop: list[int] | None = None
 
     def __post_init__(self) -> None:
+        if self.pool not in ("avg", "spatial_softmax"):
+            raise ValueError(f"EncoderConfig.pool must be avg or spatial_softmax, got {self.pool!r}")
+        if self.crop is not None and (len(self.crop) != 2 or min(self.crop) < 1):
+            raise ValueError(f"EncoderConfig.crop must be [H, W] with both >= 1, got {self.crop!r}")
         if self.frame_chunk < 1:
             raise ValueError(f"EncoderConfig.frame_chunk must be >= 1, got {self.frame_chunk}")
         if self.norm not in ("auto", "frozen_bn", "group", "batch"):
@@ -87,18 +98,19 @@ def mlp(in_dim: int, hidden: int, out_dim: int, layers: int) -> nn.Sequential:
 
 
 class SmallCNN(nn.Module):
-    """A four-layer CNN (~100k parameters) for quick CPU training on small images."""
+    """A four-layer CNN (~100k parameters) for quick CPU training on small images: a (64, 4, 4) grid flattened,
+    or with ``feature_map`` its (64, H/8, W/8) map (for a spatial softmax)."""
 
-    def __init__(self, out_features: int = 256) -> None:
+    def __init__(self, feature_map: bool = False) -> None:
         super().__init__()
         self.net = nn.Sequential(
             nn.Conv2d(3, 32, 5, stride=2, padding=2), nn.GroupNorm(8, 32), nn.ReLU(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.ReLU(),
             nn.Conv2d(64, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.ReLU(),
             nn.Conv2d(64, 64, 3, stride=1, padding=1), nn.ReLU(),
-            nn.AdaptiveAvgPool2d(4), nn.Flatten(),
+            *(() if feature_map else (nn.AdaptiveAvgPool2d(4), nn.Flatten())),
         )
-        self.num_features = 64 * 16
+        self.num_features = 64 if feature_map else 64 * 16
         self.mean, self.std = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -132,12 +144,16 @@ def replace_batch_norms(net: nn.Module, norm: str) -> nn.Module:
     return net
 
 
-def create_image_backbone(cfg: EncoderConfig) -> tuple[nn.Module, int, tuple[float, ...], tuple[float, ...]]:
-    """Returns (module, feature size, mean, std) for the configured backbone."""
+def create_image_backbone(cfg: EncoderConfig, feature_map: bool = False) -> tuple[nn.Module, int, tuple[float, ...], tuple[float, ...]]:
+    """Returns (module, feature size or channels, mean, std) for the configured backbone; ``feature_map``: the
+    module returns (N, C, h, w) maps instead of vectors."""
     if cfg.image_backbone == "small_cnn":
-        net = SmallCNN()
+        net = SmallCNN(feature_map=feature_map)
         return net, net.num_features, net.mean, net.std
     import timm  # heavy import, only when a timm model is asked for
+
+    if feature_map:
+        cfg = EncoderConfig(**{**vars(cfg), "timm_kwargs": {**cfg.timm_kwargs, "global_pool": ""}})
 
     # num_classes=0 gives pooled features; pretrained weights from a local file or cache (mtil.nn.pretrained),
     # downloaded by timm only when there is none and the hub answers
@@ -150,6 +166,44 @@ def create_image_backbone(cfg: EncoderConfig) -> tuple[nn.Module, int, tuple[flo
     mean = tuple(pcfg.get("mean", IMAGENET_MEAN))
     std = tuple(pcfg.get("std", IMAGENET_STD))
     return net, int(net.num_features), mean, std
+
+
+class SpatialSoftmax(nn.Module):
+    """Feature map (B, C, h, w) -> (B, 2·keypoints): the expected (x, y) in [-1, 1] of each of ``keypoints``
+    softmax maps (a 1x1 conv picks them), as robomimic's visual encoder does."""
+
+    def __init__(self, channels: int, keypoints: int = 32) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, feat: Tensor) -> Tensor:
+        maps = self.proj(feat)
+        b, k, h, w = maps.shape
+        attn = maps.flatten(2).softmax(-1)  # (B, k, h*w)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=feat.device), torch.linspace(-1, 1, w, device=feat.device), indexing="ij")
+        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1).to(attn)  # (h*w, 2)
+        return (attn @ grid).reshape(b, 2 * k)
+
+
+def crop_frames(frames: Tensor, size: tuple[int, int], random: bool) -> Tensor:
+    """(N, C, H, W) -> (N, C, h, w): each frame at its own random offset (from torch's global generator on the
+    frames' device), or all at the centre."""
+    n, _, H, W = frames.shape
+    h, w = size
+    if (h, w) == (H, W):
+        return frames
+    if h > H or w > W:
+        raise ValueError(f"EncoderConfig.crop {list(size)} is larger than the frames ({H}x{W})")
+    if not random:
+        top, left = (H - h) // 2, (W - w) // 2
+        return frames[:, :, top : top + h, left : left + w]
+    top = torch.randint(0, H - h + 1, (n, 1), device=frames.device)
+    left = torch.randint(0, W - w + 1, (n, 1), device=frames.device)
+    rows = (top + torch.arange(h, device=frames.device))[:, None, :, None]   # (N, 1, h, 1)
+    cols = (left + torch.arange(w, device=frames.device))[:, None, None, :]  # (N, 1, 1, w)
+    idx = torch.arange(n, device=frames.device)[:, None, None, None]
+    chans = torch.arange(frames.shape[1], device=frames.device)[None, :, None, None]
+    return frames[idx, chans, rows, cols]
 
 
 def normalize_frames(frames: Tensor, mean: Tensor, std: Tensor) -> Tensor:
@@ -166,7 +220,10 @@ class ImageEncoder(nn.Module):
     def __init__(self, cfg: EncoderConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.backbone, feats, mean, std = create_image_backbone(cfg)
+        maps = cfg.pool == "spatial_softmax"
+        self.backbone, feats, mean, std = create_image_backbone(cfg, feature_map=maps)
+        self.pool = SpatialSoftmax(feats, cfg.keypoints) if maps else nn.Identity()
+        feats = 2 * cfg.keypoints if maps else feats
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         self.proj = nn.Linear(feats, cfg.image_features)
@@ -184,13 +241,17 @@ class ImageEncoder(nn.Module):
         return self.proj.in_features
 
     def _features(self, frames: Tensor) -> Tensor:
-        return self.backbone(normalize_frames(frames, self.mean, self.std))
+        return self.pool(self.backbone(normalize_frames(frames, self.mean, self.std)))
+
+    def _crop(self, frames: Tensor, random: bool) -> Tensor:
+        return crop_frames(frames, tuple(self.cfg.crop), random) if self.cfg.crop else frames
 
     @torch.no_grad()
     def backbone_features(self, frames: Tensor) -> Tensor:
         """(N, 3, H, W) frames -> (N, feature_dim) backbone features, in chunks (for caching frozen features)."""
         was = self.backbone.training
         self.backbone.eval()
+        frames = self._crop(frames, random=False)  # cached features are the evaluation's (centre crop)
         out = torch.cat([self._features(c) for c in frames.split(self.cfg.frame_chunk)]) if len(frames) else frames.new_zeros(0, self.feature_dim)
         self.backbone.train(was)
         return out.float()
@@ -207,7 +268,7 @@ class ImageEncoder(nn.Module):
             out[mask] = self(images[mask])
             return out
         lead = images.shape[:-3]
-        frames = images.reshape(-1, *images.shape[-3:])  # (N, 3, H, W)
+        frames = self._crop(images.reshape(-1, *images.shape[-3:]), random=self.training)  # (N, 3, H, W)
         outs = []
         for chunk in frames.split(self.cfg.frame_chunk):
             if self.cfg.frozen:

@@ -82,19 +82,3 @@ class ConditionalUnet1D(nn.Module):
             x = up(res2(res1(torch.cat([x, skips.pop()], dim=1), c), c))
         return self.out(x).transpose(1, 2)
 
-
-class SpatialSoftmax(nn.Module):
-    """Feature map (B, C, h, w) -> (B, 2·keypoints): the expected (x, y) in [-1, 1] of each of ``keypoints``
-    softmax maps (a 1x1 conv picks them), as robomimic's visual encoder does."""
-
-    def __init__(self, channels: int, keypoints: int = 32) -> None:
-        super().__init__()
-        self.proj = nn.Conv2d(channels, keypoints, 1)
-
-    def forward(self, feat: Tensor) -> Tensor:
-        maps = self.proj(feat)
-        b, k, h, w = maps.shape
-        attn = maps.flatten(2).softmax(-1)  # (B, k, h*w)
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=feat.device), torch.linspace(-1, 1, w, device=feat.device), indexing="ij")
-        grid = torch.stack([xs.flatten(), ys.flatten()], dim=-1).to(attn)  # (h*w, 2)
-        return (attn @ grid).reshape(b, 2 * k)

@@ -1,0 +1,67 @@
+"""Image encoders for CPU training: the small CNN with a spatial softmax and ResNet-18 with GroupNorm (from scratch)
+train on a padded image batch; robomimic's crop augmentation is random in training and a centre crop otherwise."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mtil.batch import MASK, pad_trajectories
+from mtil.module import MTILModule
+from mtil.nn.encoders import EncoderConfig, ImageEncoder, crop_frames
+
+
+def padded_image_batch(size: int = 84, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    trajs = [{"obs": {"agentview": torch.randint(0, 256, (t, 3, size, size), generator=g, dtype=torch.uint8),
+                      "eye_in_hand": torch.randint(0, 256, (t, 3, size, size), generator=g, dtype=torch.uint8),
+                      "q": torch.randn(t, 3, generator=g)},
+              "action": torch.randn(t, 2, generator=g), "index": i} for i, t in enumerate((6, 3))]
+    return pad_trajectories(trajs)
+
+
+@pytest.mark.parametrize("backbone, pool", [("small_cnn", "spatial_softmax"), ("resnet18", "spatial_softmax"),
+                                            ("resnet18", "avg")])
+def test_cpu_image_encoders_train_a_step_on_a_padded_batch(backbone, pool):
+    torch.manual_seed(0)
+    enc = EncoderConfig(image_backbone=backbone, pool=pool, crop=[76, 76], image_features=16, lowdim_hidden=8)
+    module = MTILModule({"agentview": [3, 84, 84], "eye_in_hand": [3, 84, 84], "q": [3]}, 2, chunk_size=3,
+                        backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8}, encoder=enc)
+    module.policy.normalizer.set_stats({"action": {"mean": torch.zeros(2), "std": torch.ones(2)},
+                                        "q": {"mean": torch.zeros(3), "std": torch.ones(3)}})
+    if backbone == "resnet18":  # from scratch: GroupNorm throughout, no batch statistics
+        norms = {type(m).__name__ for m in module.modules() if "Norm" in type(m).__name__}
+        assert "BatchNorm2d" not in norms and "GroupNorm" in norms
+    batch = padded_image_batch()
+    assert not bool(batch[MASK].all())
+    module.train()
+    opt = torch.optim.AdamW(module.parameters(), lr=1e-3)
+    before = {n: p.detach().clone() for n, p in module.named_parameters()}
+    loss, *_ = module.model_step(batch)
+    loss.backward()
+    opt.step()
+    assert torch.isfinite(loss)
+    changed = {n for n, p in module.named_parameters() if not torch.equal(p, before[n])}
+    assert any("backbone" in n for n in changed) and any("pool.proj" in n for n in changed) == (pool == "spatial_softmax")
+
+
+def test_crop_is_random_in_training_and_the_centre_otherwise():
+    torch.manual_seed(0)
+    frames = torch.randint(0, 256, (64, 3, 84, 84), dtype=torch.uint8)
+    centre = crop_frames(frames, (76, 76), random=False)
+    assert torch.equal(centre, frames[:, :, 4:80, 4:80])
+    rand = crop_frames(frames, (76, 76), random=True)
+    offsets = set()
+    for i in range(len(frames)):  # every random crop is a crop of its own frame
+        hits = [(dy, dx) for dy in range(9) for dx in range(9) if torch.equal(rand[i], frames[i, :, dy:dy + 76, dx:dx + 76])]
+        assert hits
+        offsets.add(hits[0])
+    assert len(offsets) > 10  # per frame, not one offset for the batch
+    enc = ImageEncoder(EncoderConfig(image_backbone="small_cnn", pool="spatial_softmax", crop=[76, 76], image_features=8))
+    enc.eval()
+    a, b = enc(frames[:4]), enc(frames[:4])
+    assert torch.equal(a, b) and torch.allclose(a, enc.proj(enc._features(frames[:4, :, 4:80, 4:80])))
+    enc.train()
+    assert not torch.equal(enc(frames[:4]), enc(frames[:4]))
+    with pytest.raises(ValueError, match="larger than the frames"):
+        enc(torch.zeros(1, 3, 64, 64, dtype=torch.uint8))
