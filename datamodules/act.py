@@ -44,7 +44,8 @@ class ACTDataModule(EpisodeDataModule):
         cameras: cameras to train on (ACT uses ``top``).
         image_size: (H, W) to resize frames to for training and rollouts; None keeps the stored size.
         augment: random-shift augmentation of the camera frames in training.
-        num_episodes, generate, gen_height, gen_width, gen_seed, compression: scripted generation.
+        num_episodes, generate, gen_height, gen_width, gen_seed, compression: scripted generation (image datasets
+            gzip-compressed by default; null: uncompressed, as ACT writes them).
         fast_render: render generated frames and rollouts without shadows and multisampling (cheaper; ACT's
             recordings have both, which is the default). The two must agree, so it is one setting.
         gen_cameras: cameras rendered when generating (default: ``cameras`` in images mode, none in lowdim mode,
@@ -67,7 +68,7 @@ class ACTDataModule(EpisodeDataModule):
         gen_height: int = 480,
         gen_width: int = 640,
         gen_seed: int = 0,
-        compression: str | None = None,
+        compression: str | None = "gzip",
         gen_cameras: list[str] | None = None,
         cache_features: bool = False,
         fast_render: bool = False,

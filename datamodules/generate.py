@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -61,11 +62,26 @@ def generate_memory(out: str | Path, env_kwargs: Mapping[str, Any], episodes: in
 
 
 # ------------------------------------------------------------------------------------------------------- ACT
+DEFAULT_COMPRESSION = "gzip"  # HDF5's standard filter: h5py (ACT's and robomimic's loaders) reads it transparently
+
+
+def image_bytes(episodes: int, steps: int, cameras: Sequence[str], height: int, width: int) -> int:
+    """The uncompressed size of the frames of ``episodes`` episodes (uint8 RGB)."""
+    return episodes * steps * len(cameras) * height * width * 3
+
+
+def gigabytes(n: float) -> str:
+    return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.0f} MB"
+
+
 def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Sequence[str] = ("top",), height: int = 480,
-                          width: int = 640, compression: str | None = None, env_state: bool = True, seed: int = 0,
-                          max_attempts: int | None = None, fast_render: bool = False) -> dict[str, Any]:
+                          width: int = 640, compression: str | None = DEFAULT_COMPRESSION, env_state: bool = True,
+                          seed: int = 0, max_attempts: int | None = None, fast_render: bool = False) -> dict[str, Any]:
     """Write ``episodes`` successful scripted episodes to ``out``, continuing after those already there.
-    Frames are rendered as ACT's recordings are (shadows, multisampling) unless ``fast_render``.
+    Frames are rendered as ACT's recordings are (shadows, multisampling) unless ``fast_render``; the image
+    datasets are gzip-compressed unless ``compression`` is None ("none" on the command line). Before it starts it
+    prints the frames' uncompressed size (and stops when that cannot fit the disk uncompressed), after the first
+    episode the size it projects on disk.
 
     Failed replays are not written (ACT's criterion: max reward 4). Returns counts, success rate and timing, and
     for ``sim_sequential_insertion`` the reasons of the failed attempts. Its episodes also store ``/stage``, the
@@ -87,6 +103,17 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                              "final_success": 0, "failures": {}}
     if todo <= 0:
         return stats
+    from mtil.envs.aloha import TASK_LEN
+
+    raw = image_bytes(todo, TASK_LEN[task], cameras, height, width)
+    free = shutil.disk_usage(out).free
+    if cameras:
+        print(f"act/{task}: {todo} episodes x {TASK_LEN[task]} steps x {len(cameras)} camera(s) at {height}x{width}: "
+              f"{gigabytes(raw)} of frames uncompressed, written {compression or 'uncompressed'}; {gigabytes(free)} free "
+              f"in {out}", flush=True)
+        if compression is None and raw > free:
+            raise OSError(f"{out}: {gigabytes(raw)} of uncompressed frames do not fit the {gigabytes(free)} free; "
+                          f"compress (--compression gzip), lower --height/--width, or write elsewhere")
     ee_env = AlohaEnv(task, mode="ee", fast_render=True)  # renders nothing
     joint_env = AlohaEnv(task, cameras=cameras, height=height, width=width, fast_render=fast_render)
     max_attempts = max_attempts or 3 * todo + 10
@@ -106,6 +133,11 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                           extra=None if demo.stage is None else {"stage": demo.stage})
             stats["final_success"] += int(demo.final_reward >= 4)
             stats["written"] += 1
+            if stats["written"] == 1 and cameras:
+                size = episode_path(out, index).stat().st_size
+                stats["bytes_per_episode"] = size
+                tqdm.write(f"act/{task}: the first episode takes {gigabytes(size)} on disk: about {gigabytes(size * todo)} "
+                           f"for the {todo}")
             index += 1
             bar.update(1)
         elif demo.failure:

@@ -36,6 +36,22 @@ def test_generation_writes_acts_layout(generated):
     assert generate_act_episodes("sim_transfer_cube", 1, out, ("top",), 48, 64)["written"] == 0
 
 
+def test_frames_are_compressed_by_default_and_read_as_acts_loader_reads_them(generated, tmp_path, capsys):
+    out, _ = generated
+    plain = tmp_path / "plain"
+    generate_act_episodes("sim_transfer_cube", 1, plain, ("top",), 48, 64, compression=None)
+    said = capsys.readouterr().out
+    assert "1 episodes x 400 steps x 1 camera(s) at 48x64: 4 MB of frames uncompressed, written uncompressed" in said
+    with h5py.File(out / "episode_0.hdf5", "r") as f, h5py.File(plain / "episode_0.hdf5", "r") as g:
+        zipped, raw = f["/observations/images/top"], g["/observations/images/top"]
+        assert zipped.compression == "gzip" and raw.compression is None
+        # ACT's EpisodicDataset reads one frame as root[f'/observations/images/{cam}'][start_ts]
+        for t in (0, 137, 399):
+            np.testing.assert_array_equal(zipped[t], raw[t])
+        np.testing.assert_array_equal(f["action"][()], g["action"][()])
+    assert (out / "episode_0.hdf5").stat().st_size < 0.7 * (plain / "episode_0.hdf5").stat().st_size
+
+
 # ACT's scripted_policy.py (PickAndTransferPolicy, InsertionPolicy), read as constants: the waypoint times and
 # the offsets from the meet point / object, which the generator must reproduce exactly.
 ACT_TRANSFER_LEFT = [(0, None, 0), (100, [-0.1, 0, -0.02], 1), (260, [0.02, 0, -0.02], 1), (310, [0.02, 0, -0.02], 0),

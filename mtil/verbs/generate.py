@@ -25,7 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     act.add_argument("--cameras", nargs="*", default=["top"], help="cameras to render (none for low-dim only)")
     act.add_argument("--height", type=int, default=480)
     act.add_argument("--width", type=int, default=640)
-    act.add_argument("--compression", choices=["gzip", "lzf"], default=None, help="compress the image datasets")
+    act.add_argument("--compression", choices=["gzip", "lzf", "none"], default="gzip",
+                     help="HDF5 compression of the image datasets (default gzip: h5py, and so ACT's loader, reads it "
+                          "as it is; none: as ACT's record_sim_episodes.py writes them)")
     act.add_argument("--no_env_state", action="store_true", help="leave out /observations/env_state")
     act.add_argument("--seed", type=int, default=0, help="seed of the first episode's object pose")
     act.add_argument("--fast_render", action="store_true",
@@ -46,7 +48,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         from datamodules.generate import generate_act_episodes
 
         stats = generate_act_episodes(args.task, args.episodes, args.out, args.cameras, args.height, args.width,
-                                      args.compression, env_state=not args.no_env_state, seed=args.seed,
+                                      None if args.compression == "none" else args.compression, env_state=not args.no_env_state, seed=args.seed,
                                       fast_render=args.fast_render)
         print(json.dumps(stats, indent=1))
         return stats
