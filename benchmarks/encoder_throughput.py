@@ -1,5 +1,5 @@
 """Image-encoder throughput on this machine: frames per second, forward + backward, per encoder, resolution and
-numeric setting (fp32; channels-last; bf16 autocast), through ``ImageEncoder`` as training runs it.
+numeric setting (fp32; ``channels_last: true``; bf16 autocast, as ``trainer.precision: bf16-mixed``), through ``ImageEncoder`` as training runs it.
 
     python benchmarks/encoder_throughput.py [--frames 64] [--repeats 3] [--threads N] [--sizes 76x76 120x160 ...]
 
@@ -70,13 +70,10 @@ def main() -> None:
             frames = torch.randint(0, 256, (args.frames, 3, h, w), dtype=torch.uint8)
             cells, row = [], {"encoder": name, "size": size}
             for mode in args.modes:
-                enc = ImageEncoder(EncoderConfig(**ENCODERS[name], image_features=64)).train()
-                x = frames
-                if mode == "channels_last":
-                    enc = enc.to(memory_format=torch.channels_last)
-                    x = frames.contiguous(memory_format=torch.channels_last)
+                enc = ImageEncoder(EncoderConfig(**ENCODERS[name], image_features=64,
+                                                 channels_last=mode == "channels_last")).train()
                 t0 = time.monotonic()
-                seconds = timed(step_fn(enc, x, mode), args.repeats, "cpu")
+                seconds = timed(step_fn(enc, frames, mode), args.repeats, "cpu")
                 row[mode] = args.frames / seconds
                 cells.append(f"{args.frames / seconds:.1f}")
                 if time.monotonic() - t0 > 600:

@@ -65,3 +65,14 @@ def test_crop_is_random_in_training_and_the_centre_otherwise():
     assert not torch.equal(enc(frames[:4]), enc(frames[:4]))
     with pytest.raises(ValueError, match="larger than the frames"):
         enc(torch.zeros(1, 3, 64, 64, dtype=torch.uint8))
+
+
+def test_channels_last_gives_the_same_features():
+    torch.manual_seed(0)
+    frames = torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8)
+    plain = ImageEncoder(EncoderConfig(image_backbone="resnet18", pool="spatial_softmax", image_features=8)).eval()
+    fast = ImageEncoder(EncoderConfig(image_backbone="resnet18", pool="spatial_softmax", image_features=8,
+                                      channels_last=True)).eval()
+    fast.load_state_dict(plain.state_dict())
+    assert fast.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(fast(frames), plain(frames), rtol=1e-4, atol=1e-5)

@@ -51,6 +51,8 @@ class EncoderConfig:
             or ``spatial_softmax`` (``keypoints`` expected (x, y) positions, robomimic's visual core).
         crop: (H, W) random crop of every frame in training, centre crop in evaluation and rollouts (robomimic:
             84x84 frames cropped to 76x76); None: frames as they come.
+        channels_last: run the backbone in channels-last memory format (faster convolutions on many CPUs; see
+            ``benchmarks/encoder_throughput.py``). Mixed precision is the trainer's: ``trainer.precision: bf16-mixed``.
     """
 
     lowdim_hidden: int = 256
@@ -68,6 +70,7 @@ class EncoderConfig:
     pool: Literal["avg", "spatial_softmax"] = "avg"
     keypoints: int = 32
     crop: list[int] | None = None
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
         if self.pool not in ("avg", "spatial_softmax"):
@@ -229,6 +232,8 @@ class ImageEncoder(nn.Module):
         self.proj = nn.Linear(feats, cfg.image_features)
         if cfg.frozen:
             self.backbone.requires_grad_(False)
+        if cfg.channels_last:
+            self.backbone.to(memory_format=torch.channels_last)
 
     def train(self, mode: bool = True) -> "ImageEncoder":
         super().train(mode)
@@ -241,7 +246,10 @@ class ImageEncoder(nn.Module):
         return self.proj.in_features
 
     def _features(self, frames: Tensor) -> Tensor:
-        return self.pool(self.backbone(normalize_frames(frames, self.mean, self.std)))
+        x = normalize_frames(frames, self.mean, self.std)
+        if self.cfg.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.pool(self.backbone(x))
 
     def _crop(self, frames: Tensor, random: bool) -> Tensor:
         return crop_frames(frames, tuple(self.cfg.crop), random) if self.cfg.crop else frames
