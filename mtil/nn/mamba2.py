@@ -150,6 +150,7 @@ class Mamba2(nn.Module):
         """
         self._check_input(x, 3, "forward")
         bsz, seqlen, _ = x.shape
+        fresh = state is None  # a zero SSM state: the scan may skip what enters from before (ssd_chunked)
         if state is None:
             state = self.init_state(bsz, x.device, x.dtype)
         self.check_state(state, bsz)
@@ -169,7 +170,7 @@ class Mamba2(nn.Module):
             ssm_state = ssm_state.float()
         else:
             y, ssm_state = ssd_chunked(
-                xh * dt[..., None].to(xh.dtype), a * dt, b, c, self.block_len, state.ssm
+                xh * dt[..., None].to(xh.dtype), a * dt, b, c, self.block_len, None if fresh else state.ssm
             )
         y = y + xh * self.D[:, None].to(y.dtype)  # (B, L, H, P)
         y = self.norm(y.flatten(-2), z)

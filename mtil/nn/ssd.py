@@ -87,6 +87,11 @@ def ssd_chunked(
 
     # 3. Inter-chunk recurrence: carry the states across chunk boundaries (a short scan over c+1 entries).
     chunk_states = chunk_states.view(bsz, ngroups, nc, q, headdim * dstate).transpose(2, 3)  # (b, g, q, c, p*n)
+    if initial_state is None and nc == 1:
+        # One block from a zero state (short history windows): nothing enters the block, so the output is the
+        # intra-block part alone and the final state is the block's own contribution.
+        y = y_diag.permute(0, 1, 3, 4, 2, 5).permute(0, 2, 3, 1, 4, 5).reshape(bsz, s, nheads, headdim)[:, :seqlen]
+        return y.to(out_dtype), chunk_states[:, :, :, 0].reshape(bsz, nheads, headdim, dstate)
     if initial_state is None:
         init = chunk_states.new_zeros(bsz, ngroups, q, 1, headdim * dstate)
     else:

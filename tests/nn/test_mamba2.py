@@ -52,6 +52,23 @@ def test_ssd_chunked_matches_sequential_reference():
         assert (y - y_ref).abs().max() <= TOL and (f - f_ref).abs().max() <= TOL, cs
 
 
+def test_from_a_zero_state_the_short_path_matches_the_reference():
+    """initial_state None (a fresh sequence, e.g. a history window): one block skips the inter-block terms."""
+    b, h, p, n, g = 3, 4, 8, 6, 2
+    for l, cs in ((1, 64), (10, 64), (10, 10), (50, 16)):
+        x, a = torch.randn(b, l, h, p), -torch.rand(b, l, h) * 2
+        bb, cc = torch.randn(b, l, g, n), torch.randn(b, l, g, n)
+        y, f = ssd_chunked(x, a, bb, cc, cs, None)
+        y_ref, f_ref = ssd_sequential(x, a, bb, cc, torch.zeros(b, h, p, n))
+        assert (y - y_ref).abs().max() <= TOL and (f - f_ref).abs().max() <= TOL, (l, cs)
+    m = Mamba2(32, d_state=16, headdim=8, block_len=64)
+    x = torch.randn(2, 9, 32)
+    with torch.no_grad():
+        y, s = m(x)
+        y_ref, s_ref = loop(m, x, m.init_state(2))
+    assert (y - y_ref).abs().max() <= TOL and (s.ssm - s_ref.ssm).abs().max() <= TOL
+
+
 def test_long_sequence_strong_decay_is_finite():
     """The segment sums must not overflow: large dt*A over a long sequence."""
     b, l, h, p, n = 1, 2048, 2, 4, 4
