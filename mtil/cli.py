@@ -25,7 +25,7 @@ VERBS = {
 
 def usage() -> str:
     lines = ["usage: python -m mtil VERB [options]   (python -m mtil VERB --help for a verb's options)", "", "verbs:"]
-    lines += [f"  {name:<10} {desc}" for name, (_, desc) in VERBS.items()]
+    lines += [f"  {name:<13} {desc}" for name, (_, desc) in VERBS.items()]
     return "\n".join(lines)
 
 

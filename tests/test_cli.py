@@ -193,8 +193,8 @@ def test_non_finite_data_stops_at_setup_and_keeps_what_was_written(workdir):
 def test_help_lists_verbs(capsys):
     main(["--help"])
     out = capsys.readouterr().out
-    for verb in ("fit", "validate", "test", "predict"):
-        assert verb in out
+    for verb in ("fit", "validate", "test", "predict", "evaluate", "runs", "export-shards"):
+        assert f"\n  {verb} " in out
     with pytest.raises(SystemExit, match="unknown verb"):
         main(["frobnicate"])
 
