@@ -58,7 +58,8 @@ class FitETA(Callback):
     def _report(self, trainer: L.Trainer, pl_module: L.LightningModule, per_step: float, timed: int) -> None:
         per_epoch_steps = trainer.num_training_batches if isinstance(trainer.num_training_batches, int) else None
         device = pl_module.device.type
-        where = f"{device} ({torch.get_num_threads()} threads)" if device == "cpu" else device
+        threads = torch.get_num_threads()
+        where = f"{device} ({threads} thread{'s' if threads != 1 else ''})" if device == "cpu" else device
         text = f"pace       {per_step:.3g} s/step on {where} over {timed} step{'s' if timed != 1 else ''}"
         self.estimate = {"seconds_per_step": per_step}
         if per_epoch_steps:
