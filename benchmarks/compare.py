@@ -7,7 +7,9 @@ task (mean ± std over seeds, and the 95% Wilson interval of all rollouts pooled
 Every fit is an MLflow run nested under one parent run of the comparison (experiment ``compare``).
 
 Resumable: finished runs are read back from ``<workdir>/runs.jsonl`` and skipped; a fit that was cut continues
-from its ``last.ckpt`` (``--ckpt_path last``). The command of every run is printed before it starts.
+from its ``last.ckpt`` (``--ckpt_path last``). The command of every run is printed before it starts. The fits
+run in this process, importing the checkout's code as they go: to keep editing the checkout during a long
+comparison, run it from a clone (``git clone . ../bench_code && python ../bench_code/benchmarks/compare.py ...``).
 
     python benchmarks/compare.py --tasks memory_cue memory_sequence [--methods ...] [--seeds 100 200 300]
     python benchmarks/compare.py --table_from bench_compare/runs.jsonl
