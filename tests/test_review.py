@@ -33,7 +33,7 @@ def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
     assert f"evaluate   python -m mtil evaluate --ckpt_path {best.group(3)} --episodes 50" in text
     # after its first steps the fit said what the whole of it would take
     out = "\n".join(capsys_out)
-    pace = re.search(r"pace       ([\d.e-]+) s/step on cpu \(\d+ threads\) over 5 steps: an epoch \(3 steps\) ~ \d+ s, 1 epoch ~", out)
+    pace = re.search(r"pace       ([\d.e-]+) s/step on cpu \(\d+ threads?\) over 5 steps: an epoch \(3 steps\) ~ \d+ s, 1 epoch ~", out)
     assert pace and float(pace.group(1)) > 0 and run.data.tags["eta_at_start"].startswith(pace.group(1)), out[-2000:]
     # steps agree: the best checkpoint's name, its val/loss and the rollouts of the same epoch share one step
     step = int(re.search(r"step(\d+)", best.group(3)).group(1))
