@@ -4,7 +4,8 @@
                (training steps only; validation and rollouts come on top)
 
 Lightning's progress bar shows the rate and the time left in the current epoch; this says what the whole run
-costs before one waits for it, which on a CPU can be weeks. ``python -m mtil fit`` adds it to every fit; the
+costs before one waits for it, which on a CPU can be weeks. On a CPU a fit with cameras also starts with a line
+estimating the image encoders' share (``image_cost_note``), before a first step that may itself take minutes. ``python -m mtil fit`` adds it to every fit; the
 estimate is also the run's tag ``eta_at_start``.
 """
 
@@ -32,6 +33,36 @@ def duration(seconds: float) -> str:
     return f"{seconds / 86400:.1f} days"
 
 
+def image_cost_note(pl_module: L.LightningModule, datamodule: Any) -> str | None:
+    """On a CPU, before the first step: what the image encoders will cost per epoch, from one timed forward pass of
+    two blank frames per camera (eval mode, no gradient, no random numbers drawn: the model and the training
+    stream stay as they are; forward + backward is taken as 3x the forward). None without cameras."""
+    policy = getattr(pl_module, "policy", None)
+    images = getattr(getattr(policy, "encoder", None), "images", None)
+    if not images:
+        return None
+    spec = policy.obs_spec
+    seconds = 0.0
+    for key, enc in images.items():
+        was = enc.training
+        enc.eval()
+        frames = torch.zeros(2, *spec[key], dtype=torch.uint8, device=pl_module.device)
+        with torch.no_grad():
+            enc(frames)  # warm-up
+            t0 = time.monotonic()
+            enc(frames)
+            seconds += 3 * (time.monotonic() - t0) / 2  # per step's frame of this camera, forward + backward
+        enc.train(was)
+    shape = "x".join(str(d) for d in spec[next(iter(images))][1:])
+    n = len(images)
+    text = f"images     ~{seconds:.3g} s of encoder time per step ({n} camera{'s' if n != 1 else ''}, {shape}, forward + backward estimated)"
+    lengths = getattr(getattr(datamodule, "train_set", None), "lengths", None)
+    if callable(lengths):
+        steps = sum(lengths())
+        text += f": {steps} steps per epoch ~ {duration(seconds * steps)} per epoch for the encoders alone"
+    return text
+
+
 class FitETA(Callback):
     """Times training steps after the first ``skip`` (which pay for warm-up): ``steps`` of them, or as many as
     ``max_wait_s`` allows (at least one), then prints the estimate."""
@@ -41,6 +72,16 @@ class FitETA(Callback):
         self._seen = 0
         self._t0: float | None = None
         self.estimate: dict[str, Any] | None = None
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if pl_module.device.type != "cpu" or not trainer.is_global_zero:
+            return
+        try:
+            note = image_cost_note(pl_module, getattr(trainer, "datamodule", None))
+        except Exception:  # noqa: BLE001 - an estimate must never stop a fit
+            note = None
+        if note:
+            print(note, flush=True)
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:

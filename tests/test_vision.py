@@ -76,3 +76,27 @@ def test_channels_last_gives_the_same_features():
     fast.load_state_dict(plain.state_dict())
     assert fast.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(fast(frames), plain(frames), rtol=1e-4, atol=1e-5)
+
+
+def test_a_cpu_fit_with_cameras_says_what_the_encoders_cost_before_the_first_step():
+    from callbacks.eta import image_cost_note
+
+    torch.manual_seed(0)
+    module = MTILModule({"agentview": [3, 84, 84], "q": [3]}, 2, chunk_size=3,
+                        backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8},
+                        encoder=EncoderConfig(image_backbone="small_cnn", image_features=8, lowdim_hidden=8))
+    module.train()
+
+    class Data:
+        class train_set:
+            @staticmethod
+            def lengths():
+                return [50, 70]
+
+    rng, state = torch.get_rng_state(), {k: v.clone() for k, v in module.state_dict().items()}
+    note = image_cost_note(module, Data())
+    assert note.startswith("images     ~") and "(1 camera, 84x84, forward + backward estimated)" in note and "120 steps per epoch ~" in note
+    assert torch.equal(torch.get_rng_state(), rng) and module.training  # nothing drawn, nothing changed
+    assert all(torch.equal(v, module.state_dict()[k]) for k, v in state.items())
+    lowdim = MTILModule({"q": [3]}, 2, chunk_size=3, backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8})
+    assert image_cost_note(lowdim, Data()) is None
