@@ -35,21 +35,15 @@ KEPT = ("state_dict", "hyper_parameters", "datamodule_hyper_parameters", "epoch"
         "pytorch-lightning_version", "mtil_module", "mtil_mlflow")
 
 
-def policy_checkpoint(src: str | Path, dst: str | Path) -> Path:
-    """``src`` without its training state, written (atomically) at ``dst``."""
-    ckpt = load_checkpoint(src)
-    return write_torch(dst, {k: ckpt[k] for k in KEPT if k in ckpt})
-
-
-def write_model_dir(ckpt_path: str | Path, out: Path) -> Path:
-    """An MLflow model folder for a checkpoint: ``MLmodel`` + ``policy.ckpt``."""
+def write_model_dir(ckpt: dict[str, Any], out: Path) -> Path:
+    """An MLflow model folder for a loaded checkpoint: ``MLmodel`` + ``policy.ckpt`` (the checkpoint without its
+    training state, written atomically)."""
     from mlflow.models import Model
 
     import mtil
 
     out.mkdir(parents=True, exist_ok=True)
-    policy_checkpoint(ckpt_path, out / POLICY_FILE)
-    ckpt = load_checkpoint(out / POLICY_FILE)
+    write_torch(out / POLICY_FILE, {k: ckpt[k] for k in KEPT if k in ckpt})
     model = Model()
     model.add_flavor(FLAVOR, policy=POLICY_FILE, module=ckpt.get("mtil_module", "mtil.module.MTILModule"),
                      epoch=int(ckpt.get("epoch", -1)), global_step=int(ckpt.get("global_step", -1)),
@@ -69,7 +63,7 @@ def log_policy_model(client: Any, experiment_id: str, run_id: str, ckpt_path: st
                                         model_type="mtil-policy")
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            client.log_model_artifacts(logged.model_id, str(write_model_dir(ckpt_path, Path(tmp) / "model")))
+            client.log_model_artifacts(logged.model_id, str(write_model_dir(ckpt, Path(tmp) / "model")))
         if val_loss is not None:
             client.log_metric(run_id, "best/val_loss", float(val_loss), step=step, model_id=logged.model_id)
         client.finalize_logged_model(logged.model_id, "READY")

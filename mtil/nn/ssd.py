@@ -90,7 +90,7 @@ def ssd_chunked(
     if initial_state is None and nc == 1:
         # One block from a zero state (short history windows): nothing enters the block, so the output is the
         # intra-block part alone and the final state is the block's own contribution.
-        y = y_diag.permute(0, 1, 3, 4, 2, 5).permute(0, 2, 3, 1, 4, 5).reshape(bsz, s, nheads, headdim)[:, :seqlen]
+        y = y_diag.permute(0, 3, 4, 1, 2, 5).reshape(bsz, s, nheads, headdim)[:, :seqlen]  # (b, c=1, t, g, q, p)
         return y.to(out_dtype), chunk_states[:, :, :, 0].reshape(bsz, nheads, headdim, dstate)
     if initial_state is None:
         init = chunk_states.new_zeros(bsz, ngroups, q, 1, headdim * dstate)
