@@ -20,12 +20,13 @@ VERBS = {
     "lifelong": ("mtil.verbs.lifelong", "LIBERO's lifelong protocol (EWC / sequential; FWT, NBT, AUC): python -m mtil lifelong --config conf/libero_long.yaml"),
     "runs": ("mtil.verbs.runs", "the fits under a checkpoint root (status, epochs, best val/loss): python -m mtil runs"),
     "export-shards": ("mtil.verbs.export_shards", "a config's trajectories as WebDataset shards: python -m mtil export-shards --config C --out DIR"),
+    "export-lerobot": ("mtil.verbs.export_lerobot", "a config's trajectories as a LeRobot dataset: python -m mtil export-lerobot --config C --out DIR"),
 }
 
 
 def usage() -> str:
     lines = ["usage: python -m mtil VERB [options]   (python -m mtil VERB --help for a verb's options)", "", "verbs:"]
-    lines += [f"  {name:<13} {desc}" for name, (_, desc) in VERBS.items()]
+    lines += [f"  {name:<14} {desc}" for name, (_, desc) in VERBS.items()]
     return "\n".join(lines)
 
 

@@ -205,6 +205,21 @@ def test_every_config_instantiates(workdir, config):
     if config == "memory_shards.yaml":  # reads shards exported from memory.yaml, as its header says
         main(["export-shards", "--config", str(REPO / "conf" / "memory.yaml"), "--out", "data/shards/memory_cue",
               "--data.init_args.num_episodes", "6"])
+    if config == "memory_lerobot.yaml":  # reads the LeRobot dataset exported from memory.yaml, as its header says
+        main(["export-lerobot", "--config", str(REPO / "conf" / "memory.yaml"), "--out", "data/lerobot/memory_cue",
+              "--data.init_args.num_episodes", "6"])
+    if config == "lerobot.yaml":  # a downloaded ALOHA dataset: a small one in LeRobot's layout, with the same keys
+        import numpy as np
+
+        from datamodules.episodes import EpisodeDataModule, write_episode
+        from datamodules.lerobot import export_lerobot
+
+        (workdir / "aloha").mkdir()
+        for i in range(3):
+            write_episode(f"aloha/episode_{i}.hdf5", np.zeros((20, 14)), {"qpos": np.zeros((20, 14))},
+                          {"top": np.zeros((20, 48, 64, 3), np.uint8)})
+        export_lerobot(EpisodeDataModule("aloha", cameras=["top"], val_fraction=0.34), "data/lerobot/aloha_sim_insertion_human", fps=50)
+        (workdir / "data/lerobot/aloha_sim_insertion_human/meta/mtil.json").unlink()  # as LeRobot's own datasets
     if config.startswith("libero_"):  # LIBERO's files cannot be downloaded here: two small ones in its layout
         from libero_files import write_libero_file
 

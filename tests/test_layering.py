@@ -134,14 +134,14 @@ def print_config(capsys, verb_main, argv: list[str]) -> dict:
 
 def test_print_config_of_every_verb_gives_the_same_model_and_data(workdir, capsys):
     from mtil.cli import main
-    from mtil.verbs import evaluate, export_shards, lifelong
+    from mtil.verbs import evaluate, export_lerobot, export_shards, lifelong
 
     args = ["--config", str(REPO / "conf" / "memory.yaml"), "--model.backbone.d_model", "48", "--data.init_args.delay", "7",
             "--print_config"]
     fit = print_config(capsys, main, ["fit", *args])
     assert fit["model"]["class_path"] == "mtil.module.MTILModule"
     assert fit["model"]["init_args"]["backbone"]["d_model"] == 48 and fit["data"]["init_args"]["delay"] == 7
-    for verb_main in (evaluate.main, export_shards.main, lifelong.main):
+    for verb_main in (evaluate.main, export_shards.main, export_lerobot.main, lifelong.main):
         got = print_config(capsys, verb_main, args)
         assert got["model"] == fit["model"] and got["data"] == fit["data"], verb_main.__module__
 

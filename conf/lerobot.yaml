@@ -1,0 +1,44 @@
+# MTIL (full history) on a LeRobot dataset in a local folder (v3.0 or v2.x). Download one with the hub's own
+# command-line tool (pip install huggingface_hub), then train, e.g. ALOHA sim insertion recorded by humans:
+#   hf download --repo-type dataset lerobot/aloha_sim_insertion_human --local-dir data/lerobot/aloha_sim_insertion_human
+#   python -m mtil fit --config conf/lerobot.yaml
+# For another dataset set data.init_args.root and obs_keys (its meta/info.json lists the features); the model's
+# action chunk and sizes below are ACT's on ALOHA (50 Hz). A dataset from elsewhere records no simulator, so this
+# config has no rollout callback; datasets written by `python -m mtil export-lerobot` do (conf/memory_lerobot.yaml).
+seed_everything: 0
+trainer:
+  max_epochs: 500
+  check_val_every_n_epoch: 5
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: lerobot
+checkpoint:
+  root_dir: checkpoints/lerobot
+data:
+  class_path: datamodules.lerobot.LeRobotDataModule
+  init_args:
+    root: data/lerobot/aloha_sim_insertion_human  # fill in: a local LeRobot dataset folder
+    obs_keys: [observation.state, observation.images.top]
+    image_size: [240, 320]
+    stats: recompute  # the training split's statistics (dataset: the dataset's own meta/stats.json)
+    frame_cache: data/lerobot/frame_cache/aloha_sim_insertion_human  # each video decoded once
+    batch_size: 8
+    num_workers: 2
+model:
+  chunk_size: 100
+  history: full
+  backbone:
+    kind: mamba2
+    d_model: 512
+    n_layers: 4
+    d_state: 64
+    headdim: 64
+  encoder:
+    image_backbone: resnet18
+    pretrained: true
+    image_features: 512
+    frame_chunk: 400
+    checkpointing: true
+  lr: 1.0e-4
+  warmup_steps: 500
