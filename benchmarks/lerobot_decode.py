@@ -9,7 +9,8 @@ video against the same episodes from HDF5.
    codec, key frame every 2 frames) and with H.264.
 2. Decoding: every episode decoded whole, frames per second, through PyAV as ``LeRobotDataModule`` reads it
    (one pass per episode, RGB conversion included) and, when it is importable, torchcodec (LeRobot's default
-   decoder); against reading the same frames from the HDF5 files.
+   decoder); against reading the same frames from the HDF5 files; and the codec's loss against them (mean
+   absolute error, PSNR).
 3. Training: the same small image policy (small CNN, frames resized to ``--train-size``) fitted for ``--epochs``
    epochs from the HDF5 files, from the AV1 dataset decoding every epoch, and from the AV1 dataset with the
    decoded-frame cache; median seconds per training epoch after the first.
@@ -85,6 +86,26 @@ def hdf5_rate(data_dir: Path) -> float:
     return frames / (time.perf_counter() - t0)
 
 
+def fidelity(hdf5_dir: Path, root: Path) -> dict[str, float]:
+    """Decoded frames against the HDF5 originals: mean absolute error (grey levels of 255) and PSNR (dB)."""
+    from datamodules.episodes import EpisodeDataset, list_episodes
+    from datamodules.lerobot import LeRobotDataModule
+
+    original = EpisodeDataset(list_episodes(hdf5_dir), [], ["top"], 14)
+    dm = LeRobotDataModule(str(root), obs_keys=["observation.images.top"], val_fraction=0.0, task_embedding="none")
+    ds = dm.make_dataset(dm.trajectory_ids(), False)
+    abs_sum = sq_sum = n = 0.0
+    for i in range(len(ds)):
+        a, b = original.frames(i, "top"), ds.frames(i, "top")
+        for t in range(0, len(a), 50):  # 50 frames at a time: a 480x640 episode in floats is gigabytes
+            d = a[t : t + 50].float() - b[t : t + 50].float()
+            abs_sum += d.abs().sum(dtype=torch.float64).item()
+            sq_sum += d.square().sum(dtype=torch.float64).item()
+            n += d.numel()
+    mse = sq_sum / n
+    return {"mean_abs": abs_sum / n, "psnr": float(10 * np.log10(255**2 / mse)) if mse > 0 else float("inf")}
+
+
 class EpochTimes:
     """Seconds of each training epoch (loading, forward, backward, optimiser; no validation)."""
 
@@ -107,10 +128,10 @@ class EpochTimes:
 def train_epochs(data: list[str], train_size: list[int], epochs: int, workdir: Path, name: str) -> list[float]:
     from mtil.verbs.config import cli_main
 
-    args = ["fit", "--config", str(REPO / "conf" / "act.yaml"), *data,
+    args = ["--config", str(REPO / "conf" / "act.yaml"), *data,
             "--trainer.max_epochs", str(epochs), "--trainer.check_val_every_n_epoch", str(epochs + 1),
             "--trainer.callbacks", "[]", "--trainer.logger", "false", "--trainer.enable_progress_bar", "false",
-            "--trainer.enable_model_summary", "false", "--trainer.enable_checkpointing", "false",
+            "--trainer.enable_model_summary", "false",
             "--checkpoint.root_dir", str(workdir / "ckpt" / name),
             "--data.init_args.image_size", json.dumps(train_size), "--data.init_args.batch_size", "2",
             "--data.init_args.num_workers", "0",
@@ -134,6 +155,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--workdir", default="/tmp/lerobot_bench")
     p.add_argument("--out", default=None)
+    p.add_argument("--skip-train", action="store_true", help="decoding only")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -154,15 +176,19 @@ def main() -> None:
             print(f"exported {root.name} in {time.perf_counter() - t0:.0f} s")
         sets[codec] = root
     size = lambda d: sum(f.stat().st_size for f in Path(d).rglob("*") if f.is_file()) / 1e6  # noqa: E731
-    rows = {"hdf5 (gzip)": {"read": hdf5_rate(Path(kw["data_dir"])), "MB": size(kw["data_dir"])}}
+    rows = {"hdf5 (gzip)": {"read": hdf5_rate(Path(kw["data_dir"])), "MB": size(kw["data_dir"]), "mean_abs": 0.0,
+                            "psnr": float("inf")}}
     for codec, root in sets.items():
+        loss = fidelity(Path(kw["data_dir"]), root)
         for dec, rate in decode_rates(root, args.threads).items():
-            rows[f"{codec} / {dec}"] = {"read": rate, "MB": size(root / "videos")}
+            rows[f"{codec} / {dec}"] = {"read": rate, "MB": size(root / "videos"), **loss}
     print(f"\nDecoding {args.episodes} episodes x 400 frames at {h}x{w}, {args.threads} thread(s) for torch; "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores\n")
-    print("| source / decoder | frames/s | MB on disk |\n|---|---:|---:|")
+    print("| source / decoder | frames/s | MB on disk | mean abs error (of 255) | PSNR dB |\n|---|---:|---:|---:|---:|")
     for name, r in rows.items():
-        print(f"| {name} | {r['read']:.0f} | {r['MB']:.1f} |")
+        print(f"| {name} | {r['read']:.0f} | {r['MB']:.1f} | {r['mean_abs']:.2f} | {r['psnr']:.1f} |")
+    if args.skip_train:
+        return
 
     train = {}
     th, tw = args.train_size

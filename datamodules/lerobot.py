@@ -454,6 +454,12 @@ class LeRobotDataModule(TrajectoryDataModule):
         episodes: use only these episode indices (default: all).
         frame_cache: folder for decoded (and resized) frames, one ``.npy`` per episode and camera, so that each
             video is decoded once; None decodes every epoch.
+        rename: policy names for LeRobot features, e.g. ``{observation.state: qpos}``, so that the policy's
+            observations match an environment's (below).
+        env: a data module (``{class_path, init_args}``) whose environment runs the rollouts of this data, for a
+            dataset recorded in a simulator this project has, e.g. LeRobot's ``aloha_sim_insertion_human`` and
+            ``datamodules.act.ACTDataModule`` with ``task: sim_insertion`` (see ``conf/lerobot.yaml``); default:
+            the one recorded by ``export-lerobot`` in ``meta/mtil.json``, else none.
         val_fraction, split_seed: a seeded split by episode, used when info.json's ``splits`` has no
             validation split (``val``, ``validation`` or ``test``).
         batch_size, num_workers, bucket, augment_noise: as in the other data modules.
@@ -462,7 +468,8 @@ class LeRobotDataModule(TrajectoryDataModule):
     def __init__(self, root: str = "data/lerobot/dataset", obs_keys: list[str] | None = None, action_key: str = "action",
                  image_size: tuple[int, int] | None = None, stats: Literal["recompute", "dataset"] = "recompute",
                  task_embedding: Literal["auto", "learned", "text", "none"] = "auto", text_encoder: str | None = None,
-                 episodes: list[int] | None = None, frame_cache: str | None = None, val_fraction: float = 0.1,
+                 episodes: list[int] | None = None, frame_cache: str | None = None,
+                 rename: dict[str, str] | None = None, env: dict[str, Any] | None = None, val_fraction: float = 0.1,
                  split_seed: int = 0, batch_size: int = 8, num_workers: int = 0, bucket: bool = True,
                  augment_noise: float = 0.0) -> None:
         super().__init__(None, image_size, batch_size, val_fraction, split_seed, num_workers, bucket, augment_noise)
@@ -477,8 +484,9 @@ class LeRobotDataModule(TrajectoryDataModule):
         self.frame_cache = Path(frame_cache) if frame_cache else None
         self.folder.check_key(action_key)
         chosen = list(obs_keys) if obs_keys is not None else self.folder.vector_keys + self.folder.camera_keys
-        for k in chosen:
+        for k in [*chosen, *(rename or {})]:
             self.folder.check_key(k)
+        self.rename, self.env_spec = dict(rename or {}), env
         self.vectors, self.camera_map = self._names(chosen)
         if episodes is not None:
             have = {e["index"] for e in self.folder.episodes}
@@ -490,9 +498,12 @@ class LeRobotDataModule(TrajectoryDataModule):
         self._codes: np.ndarray | None = None
 
     def _names(self, chosen: list[str]) -> tuple[dict[str, tuple[str, int, int]], dict[str, str]]:
-        """Policy names of the chosen features: the exporter's original names (``meta/mtil.json``) where it
-        recorded them, else ``policy_name``."""
-        parts = self.folder.mtil.get("parts") or {}
+        """Policy names of the chosen features: ``rename``'s, else the exporter's original names
+        (``meta/mtil.json``) where it recorded them, else ``policy_name``."""
+        parts = dict(self.folder.mtil.get("parts") or {})
+        for key, name in self.rename.items():
+            dim = 3 if key in self.folder.camera_keys else int(np.prod(self.folder.features[key]["shape"]))
+            parts[key] = [[name, dim]]
         vectors: dict[str, tuple[str, int, int]] = {}
         cameras: dict[str, str] = {}
         for key in chosen:
@@ -610,11 +621,12 @@ class LeRobotDataModule(TrajectoryDataModule):
 
     # ---------------------------------------------------------------------------------------------- rollouts
     def env_factory(self, task: int | None = None) -> Callable[..., Any] | None:
-        """The environment of the data module an exported dataset came from (``meta/mtil.json``), else None."""
-        src = self.folder.mtil.get("source") or {}
+        """The environment of ``env``'s data module, else of the one an exported dataset came from
+        (``meta/mtil.json``), else None."""
+        src = self.env_spec or self.folder.mtil.get("source") or {}
         if "class_path" not in src:
             return None
-        source = instantiate(src, f"{self.folder.root / MTIL_META}: source")
+        source = instantiate(src, "data.init_args.env" if self.env_spec else f"{self.folder.root / MTIL_META}: source")
         k = self.task_index if task is None else task
         k = 0 if k is None else k
         names = list(getattr(source, "task_names", []) or [])
@@ -628,8 +640,9 @@ class LeRobotDataModule(TrajectoryDataModule):
 
     def env_hint(self) -> str:
         return (f"{self.folder.root} records no simulator (only datasets written by `python -m mtil export-lerobot` "
-                "do, in meta/mtil.json); train with trainer.callbacks without the rollout callback, or evaluate on "
-                "the original task's config")
+                "do, in meta/mtil.json): name one with data.init_args.env (a data module whose environment matches "
+                "the data, with data.init_args.rename mapping the features to its observation names), or train "
+                "without the rollout callback")
 
     def splits(self) -> tuple[list[int], list[int]]:
         """The base's split, narrowed to the selected task's episodes (``select_task``)."""
@@ -682,10 +695,17 @@ def _stat_lists(stats: Mapping[str, np.ndarray], count: int) -> dict[str, Any]:
     return {s: np.asarray(stats[s], np.float64).tolist() for s in ("min", "max", "mean", "std")} | {"count": [int(count)]}
 
 
-def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel statistics of (T, H, W, 3) uint8 frames in [0, 1], shaped (3, 1, 1) as LeRobot stores them."""
-    x = frames.reshape(-1, 3).astype(np.float64) / 255.0
-    return {s: f(x, 0).reshape(3, 1, 1) for s, f in (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std))}
+def _image_stats(frames: np.ndarray, max_frames: int = 100, max_side: int = 160) -> dict[str, np.ndarray]:
+    """Per-channel statistics of (T, H, W, 3) uint8 frames in [0, 1], shaped (3, 1, 1) as LeRobot stores them,
+    from up to ``max_frames`` evenly spaced frames subsampled to about ``max_side`` pixels (as LeRobot samples
+    them: the statistics of a 480x640 episode from every pixel would take gigabytes)."""
+    step_t = max(1, -(-len(frames) // max_frames))
+    step_px = max(1, max(frames.shape[1:3]) // max_side)
+    x = frames[::step_t, ::step_px, ::step_px].reshape(-1, 3).astype(np.float32) / 255.0
+    mean = x.mean(0, dtype=np.float64)
+    std = np.sqrt(np.maximum((np.square(x, dtype=np.float64)).mean(0) - mean**2, 0.0))
+    return {s: v.reshape(3, 1, 1) for s, v in (("min", x.min(0).astype(np.float64)), ("max", x.max(0).astype(np.float64)),
+                                               ("mean", mean), ("std", std))}
 
 
 class _Video:

@@ -196,6 +196,13 @@ def test_a_dataset_from_elsewhere_gets_lerobot_names_and_no_environment(workdir)
     assert back.env_factory() is None and "export-lerobot" in back.env_hint()
     only = LeRobotDataModule(str(workdir / "lr"), obs_keys=["observation.state"])
     assert only.obs_spec == {"state": [4]}
+    # a dataset recorded in a simulator this project has: its features renamed to the environment's observations
+    named = LeRobotDataModule(str(workdir / "lr"), rename={"observation.state": "state", "observation.images.top": "camera"},
+                              env={"class_path": "datamodules.memory.MemoryDataModule", "init_args": {"delay": 4}})
+    assert set(named.obs_spec) == {"state", "environment_state", "camera"}
+    assert named.env_factory()().unwrapped.delay == 4
+    with pytest.raises(KeyError, match="observation.nope"):
+        LeRobotDataModule(str(workdir / "lr"), rename={"observation.nope": "x"})
 
 
 def test_bad_datasets_are_refused_naming_the_file_and_episode(workdir):

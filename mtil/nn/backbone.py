@@ -36,6 +36,8 @@ class BackboneConfig:
         d_state, headdim, expand, d_conv, block_len, ngroups: see ``Mamba2``.
         chunk_size: deprecated name of ``block_len`` (older configs and checkpoints); use ``block_len``.
         kernel: ``auto`` uses mamba_ssm's Triton kernels on CUDA when importable; ``torch`` forces the PyTorch scan.
+        compile: run each layer's parallel pass through ``torch.compile`` (needs a C++ compiler on a CPU; see
+            ``benchmarks/bench_scan.py --compile`` for whether it pays on your machine).
     Transformer:
         n_heads: attention heads.
     """
@@ -54,6 +56,7 @@ class BackboneConfig:
     kernel: Kernel = "auto"
     n_heads: int = 4
     chunk_size: int | None = None
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.chunk_size is not None:
@@ -115,7 +118,7 @@ class MambaBlock(nn.Module):
         self.norm = RMSNorm(cfg.d_model)
         self.mixer = Mamba2(
             cfg.d_model, d_state=cfg.d_state, headdim=cfg.headdim, expand=cfg.expand, d_conv=cfg.d_conv,
-            block_len=cfg.block_len, ngroups=cfg.ngroups, kernel=cfg.kernel,
+            block_len=cfg.block_len, ngroups=cfg.ngroups, kernel=cfg.kernel, compile=cfg.compile,
         )
         self.drop = nn.Dropout(cfg.dropout)
         self.mlp = MLP(cfg.d_model, cfg.mlp_ratio, cfg.dropout) if cfg.mlp_ratio > 0 else None

@@ -8,9 +8,10 @@ projection. The SSD scan is ``mtil.nn.ssd`` (pure PyTorch); on CUDA tensors the 
 
 from __future__ import annotations
 
-import warnings
-
 import math
+import os
+import shutil
+import warnings
 from typing import Literal, NamedTuple
 
 import torch
@@ -63,6 +64,7 @@ class Mamba2(nn.Module):
         conv_bias: bool = True,
         kernel: Kernel = "auto",
         chunk_size: int | None = None,
+        compile: bool = False,
     ) -> None:
         super().__init__()
         if chunk_size is not None:
@@ -84,6 +86,8 @@ class Mamba2(nn.Module):
         self.d_inner, self.nheads, self.ngroups, self.block_len = d_inner, nheads, ngroups, block_len
         self.conv_dim = d_inner + 2 * ngroups * d_state
         self.kernel = kernel
+        self.compile = compile  # the parallel pass through torch.compile (built on first use, per process)
+        self._compiled = None
 
         self.in_proj = nn.Linear(d_model, 2 * d_inner + 2 * ngroups * d_state + nheads, bias=bias)
         self.conv1d = nn.Conv1d(self.conv_dim, self.conv_dim, d_conv, groups=self.conv_dim, bias=conv_bias)
@@ -154,6 +158,28 @@ class Mamba2(nn.Module):
         if state is None:
             state = self.init_state(bsz, x.device, x.dtype)
         self.check_state(state, bsz)
+        if getattr(self, "compile", False) and not self._use_fused(x):
+            return self._compiled_fn("_parallel", x)(x, state, fresh)
+        return self._parallel(x, state, fresh)
+
+    def _compiled_fn(self, name: str, x: Tensor):
+        """``torch.compile`` of method ``name``, built on first use (one graph per input shape: dynamic shapes do
+        not lower for this layer on torch 2.14's inductor)."""
+        compiled = self.__dict__.setdefault("_compiled", None) or {}
+        if name not in compiled:
+            if x.device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "c++", "g++", "clang++") if c):
+                raise RuntimeError("Mamba2: compile: true needs a C++ compiler on a CPU (torch.compile's inductor "
+                                   "builds C++ kernels); install one (apt-get install g++) or set compile: false")
+            compiled[name] = torch.compile(getattr(self, name), dynamic=False)
+            self._compiled = compiled
+        return compiled[name]
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_compiled"] = None  # compiled functions belong to their process
+        return state
+
+    def _parallel(self, x: Tensor, state: Mamba2State, fresh: bool) -> tuple[Tensor, Mamba2State]:
         z, xbc, dt = self._split(self.in_proj(x))  # (B, L, d_inner), (B, L, conv_dim), (B, L, H)
 
         # Causal depthwise conv: the carried window stands in for the left padding.
@@ -188,6 +214,11 @@ class Mamba2(nn.Module):
         """
         self._check_input(x, 2, "step")
         self.check_state(state, x.size(0))
+        if getattr(self, "compile", False) and not self._use_fused(x):
+            return self._compiled_fn("_step", x)(x, state)
+        return self._step(x, state)
+
+    def _step(self, x: Tensor, state: Mamba2State) -> tuple[Tensor, Mamba2State]:
         z, xbc, dt = self._split(self.in_proj(x))  # (B, d_inner), (B, conv_dim), (B, H)
         window = torch.cat([state.conv.to(xbc.dtype), xbc[..., None]], dim=-1)  # (B, conv_dim, d_conv)
         xbc = (window * self.conv1d.weight[:, 0]).sum(-1)

@@ -20,19 +20,39 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
+_MASKS: dict[tuple[int, int, str], Tensor] = {}
+
+
+def tril_mask(t: int, diagonal: int, device: torch.device) -> Tensor:
+    """``torch.tril`` of a (t, t) boolean ones matrix, built once per size, diagonal and device."""
+    key = (t, diagonal, str(device))
+    if key not in _MASKS:
+        _MASKS[key] = torch.tril(torch.ones(t, t, dtype=torch.bool, device=device), diagonal=diagonal)
+    return _MASKS[key]
+
+
 def segsum(a: Tensor) -> Tensor:
     """Segment sums out[..., i, j] = a[..., j+1] + ... + a[..., i] for j <= i, and -inf above the diagonal.
 
     Built from masked cumulative sums of a single term rather than differences of a long cumulative sum,
-    which would cancel catastrophically in fp32 for long chunks.
+    which would cancel catastrophically in fp32 over many terms (the scan across chunks uses it).
     """
     t = a.size(-1)
     a = a.unsqueeze(-1).expand(*a.shape, t)  # (..., t, t): a[..., i, j] = a_i
-    strictly_lower = torch.tril(torch.ones(t, t, dtype=torch.bool, device=a.device), diagonal=-1)
-    a = a.masked_fill(~strictly_lower, 0.0)
+    a = a.masked_fill(~tril_mask(t, -1, a.device), 0.0)
     out = torch.cumsum(a, dim=-2)  # out[i, j] = sum_{k=j+1..i} a_k
-    lower = torch.tril(torch.ones(t, t, dtype=torch.bool, device=a.device), diagonal=0)
-    return out.masked_fill(~lower, float("-inf"))
+    return out.masked_fill(~tril_mask(t, 0, a.device), float("-inf"))
+
+
+def block_decay(a: Tensor) -> Tensor:
+    """exp(segsum(a)) inside a block: out[..., i, j] = exp(a_{j+1} + ... + a_i) for j <= i, else 0, as the
+    difference of cumulative sums (the fused Mamba-2 kernels' form) taken in fp64, so that strong decays over
+    a long block cancel no digits (fp32 would lose |cumsum| * eps). It saves segsum's (t, t) cumulative sum and
+    its reversed-cumsum backward, the largest element-wise cost of the scan on a CPU."""
+    t = a.size(-1)
+    a_cum = torch.cumsum(a.double(), dim=-1)
+    diff = (a_cum.unsqueeze(-1) - a_cum.unsqueeze(-2)).float()  # (..., t, t)
+    return torch.exp(diff.masked_fill(~tril_mask(t, 0, a.device), float("-inf")))
 
 
 def ssd_chunked(
@@ -77,7 +97,7 @@ def ssd_chunked(
 
     # 1. Intra-chunk outputs: the quadratic (attention-like) form inside each block.
     cb = c @ b.transpose(-1, -2)  # (b, g, c, t, s)
-    scores = cb[:, :, None] * torch.exp(segsum(a))  # (b, g, q, c, t, s)
+    scores = cb[:, :, None] * block_decay(a)  # (b, g, q, c, t, s)
     y_diag = scores @ x_heads  # (b, g, q, c, t, p)
 
     # 2. Each chunk's own contribution to the state at its end.

@@ -171,3 +171,34 @@ def test_fused_mamba_ssm_path_agrees_with_the_pytorch_scan_forward_and_backward(
         m.kernel = "torch"
         step_t = m.step(x[:, 0], s0)
     assert (step_f[0] - step_t[0]).abs().max() <= 1e-3
+
+
+def test_compiled_parallel_pass_equals_the_eager_one_forward_and_backward():
+    """``compile: true`` (torch.compile of the parallel pass) computes what the eager pass does, gradients too;
+    without a C++ compiler on a CPU it refuses with what to do."""
+    import shutil
+
+    torch.manual_seed(0)
+    eager = Mamba2(32, d_state=8, headdim=8, block_len=16)
+    compiled = Mamba2(32, d_state=8, headdim=8, block_len=16, compile=True)
+    compiled.load_state_dict(eager.state_dict())
+    x = torch.randn(2, 40, 32)
+    if not any(shutil.which(c) for c in ("c++", "g++", "clang++")):
+        with pytest.raises(RuntimeError, match="needs a C++ compiler"):
+            compiled(x)
+        return
+    xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ya, sa = eager(xa)
+    yb, sb = compiled(xb)
+    assert (ya - yb).abs().max() <= TOL and (sa.ssm - sb.ssm).abs().max() <= TOL
+    ya.square().mean().backward()
+    yb.square().mean().backward()
+    assert (xa.grad - xb.grad).abs().max() <= TOL
+    for (name, pa), pb in zip(eager.named_parameters(), compiled.parameters()):
+        assert (pa.grad - pb.grad).abs().max() <= 1e-4 * (1 + pa.grad.abs().max()), name
+    with torch.inference_mode():  # and the control loop's step
+        state_a, state_b = eager.init_state(2), compiled.init_state(2)
+        for t in range(3):
+            ya, state_a = eager.step(x[:, t], state_a)
+            yb, state_b = compiled.step(x[:, t], state_b)
+            assert (ya - yb).abs().max() <= TOL and (state_a.ssm - state_b.ssm).abs().max() <= TOL
