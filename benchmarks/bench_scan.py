@@ -94,7 +94,7 @@ def main() -> None:
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for name, (kw, batch, length) in sizes.items():
         torch.manual_seed(0)
-        cfg = BackboneConfig(**kw, kernel=args.kernel, compile=args.compile)
+        cfg = BackboneConfig(**kw, kernel=args.kernel, **({"compile": True} if args.compile else {}))
         model = MambaBackbone(cfg).to(args.device)
         x = torch.randn(batch, length, cfg.d_model, device=args.device, requires_grad=True)
 
