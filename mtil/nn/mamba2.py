@@ -182,10 +182,19 @@ class Mamba2(nn.Module):
     def _parallel(self, x: Tensor, state: Mamba2State, fresh: bool) -> tuple[Tensor, Mamba2State]:
         z, xbc, dt = self._split(self.in_proj(x))  # (B, L, d_inner), (B, L, conv_dim), (B, L, H)
 
-        # Causal depthwise conv: the carried window stands in for the left padding.
-        xbc = torch.cat([state.conv.to(xbc.dtype), xbc.transpose(1, 2)], dim=-1)  # (B, conv_dim, d_conv-1+L)
-        conv_state = xbc[..., xbc.size(-1) - (self.d_conv - 1):]
-        xbc = F.silu(F.conv1d(xbc, self.conv1d.weight, self.conv1d.bias, groups=self.conv_dim)).transpose(1, 2)
+        # Causal depthwise conv: the carried window stands in for the left padding (from a zero state, the
+        # convolution's own zero padding does, without concatenating a copy of the input).
+        k, seqlen = self.d_conv - 1, x.size(1)
+        if fresh:
+            xt = xbc.transpose(1, 2)  # (B, conv_dim, L)
+            tail = xt[..., max(seqlen - k, 0):]
+            conv_state = F.pad(tail, (k - tail.size(-1), 0)) if tail.size(-1) < k else tail
+            conv = F.conv1d(xt, self.conv1d.weight, self.conv1d.bias, padding=k, groups=self.conv_dim)[..., :seqlen]
+        else:
+            xt = torch.cat([state.conv.to(xbc.dtype), xbc.transpose(1, 2)], dim=-1)  # (B, conv_dim, d_conv-1+L)
+            conv_state = xt[..., xt.size(-1) - k:]
+            conv = F.conv1d(xt, self.conv1d.weight, self.conv1d.bias, groups=self.conv_dim)
+        xbc = F.silu(conv).transpose(1, 2)
 
         xh, b, c, dt, a = self._ssm_inputs(xbc, dt)  # (B, L, H, P), (B, L, G, N) x2, (B, L, H), (H,)
         if self._use_fused(x):

@@ -44,15 +44,34 @@ def segsum(a: Tensor) -> Tensor:
     return out.masked_fill(~tril_mask(t, 0, a.device), float("-inf"))
 
 
+class _BlockDecay(torch.autograd.Function):
+    """exp(segsum(a)) with a hand-written backward: d a_cum_i = sum_j (G * L)_ij - sum_k (G * L)_ki, then the
+    reversed cumulative sum over the block (autograd would keep the (t, t) difference in fp64 and reduce its
+    broadcasts one by one)."""
+
+    @staticmethod
+    def forward(ctx, a: Tensor) -> Tensor:  # type: ignore[override]
+        t = a.size(-1)
+        a_cum = torch.cumsum(a.double(), dim=-1)
+        decay = (a_cum.unsqueeze(-1) - a_cum.unsqueeze(-2)).float()  # (..., t, t)
+        decay = decay.masked_fill_(~tril_mask(t, 0, a.device), float("-inf")).exp_()
+        ctx.save_for_backward(decay)
+        return decay
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        (decay,) = ctx.saved_tensors
+        gl = grad * decay  # zero above the diagonal, as decay is
+        d_cum = gl.sum(-1) - gl.sum(-2)  # (..., t)
+        return d_cum.flip(-1).cumsum(-1).flip(-1)  # d a_k = sum_{i >= k} d a_cum_i
+
+
 def block_decay(a: Tensor) -> Tensor:
     """exp(segsum(a)) inside a block: out[..., i, j] = exp(a_{j+1} + ... + a_i) for j <= i, else 0, as the
     difference of cumulative sums (the fused Mamba-2 kernels' form) taken in fp64, so that strong decays over
     a long block cancel no digits (fp32 would lose |cumsum| * eps). It saves segsum's (t, t) cumulative sum and
     its reversed-cumsum backward, the largest element-wise cost of the scan on a CPU."""
-    t = a.size(-1)
-    a_cum = torch.cumsum(a.double(), dim=-1)
-    diff = (a_cum.unsqueeze(-1) - a_cum.unsqueeze(-2)).float()  # (..., t, t)
-    return torch.exp(diff.masked_fill(~tril_mask(t, 0, a.device), float("-inf")))
+    return _BlockDecay.apply(a)
 
 
 def ssd_chunked(

@@ -202,3 +202,21 @@ def test_compiled_parallel_pass_equals_the_eager_one_forward_and_backward():
             ya, state_a = eager.step(x[:, t], state_a)
             yb, state_b = compiled.step(x[:, t], state_b)
             assert (ya - yb).abs().max() <= TOL and (state_a.ssm - state_b.ssm).abs().max() <= TOL
+
+
+def test_block_decay_and_its_gradient_equal_the_segment_sums():
+    """The in-block decay (difference of fp64 cumulative sums, hand-written backward) against exp(segsum) and
+    autograd, in float64, strong decays included."""
+    from mtil.nn.ssd import block_decay, segsum
+
+    torch.manual_seed(0)
+    for scale in (0.5, 20.0):
+        a = (-torch.rand(2, 3, 64, dtype=torch.float64) * scale).requires_grad_()
+        g = torch.randn(2, 3, 64, 64, dtype=torch.float64)
+        ref = torch.exp(segsum(a))
+        (ref * g).sum().backward()
+        grad_ref, a.grad = a.grad.clone(), None
+        out = block_decay(a.float())
+        (out.double() * g).sum().backward()
+        assert (out.double() - ref).abs().max() < 1e-6
+        assert (a.grad - grad_ref).abs().max() < 1e-4 * (1 + grad_ref.abs().max())
