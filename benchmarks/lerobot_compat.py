@@ -8,7 +8,10 @@ LeRobot pins an older torch than this project, so it lives in its own environmen
         "torch==2.10.*" "torchvision==0.25.*"
     python benchmarks/lerobot_compat.py --lerobot-python /work/lrvenv/bin/python DATASET [DATASET ...]
 
-For each dataset folder this script (in the project's environment) reads every episode with
+With ``--make-with-lerobot DIR`` it first records a small dataset with LeRobot's own writer
+(``LeRobotDataset.create`` / ``add_frame`` / ``save_episode``: a video camera, an image camera stored in the
+parquet rows, two tasks) and compares that one too: the reading direction, on a dataset this project did not
+write. For each dataset folder this script (in the project's environment) reads every episode with
 ``LeRobotDataModule``, runs a child in LeRobot's environment that loads the folder with
 ``lerobot.datasets.lerobot_dataset.LeRobotDataset(repo_id, root=DIR)`` (a v2.1 folder is converted first with
 LeRobot's ``convert_dataset_v21_to_v30``, as LeRobot 0.4 reads only v3.0) and reads every frame, and prints the
@@ -54,6 +57,32 @@ print(json.dumps({"version": version + ("" if version == "v3.0" else "->v3.0"), 
 """
 
 
+MAKE = r"""
+import sys
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+root = sys.argv[1]
+features = {
+    "observation.state": {"dtype": "float32", "shape": (6,), "names": [f"joint{i}" for i in range(6)]},
+    "action": {"dtype": "float32", "shape": (6,), "names": [f"joint{i}" for i in range(6)]},
+    "observation.images.cam": {"dtype": "video", "shape": (64, 80, 3), "names": ["height", "width", "channels"]},
+    "observation.images.wrist": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+}
+ds = LeRobotDataset.create("local/made", fps=30, features=features, root=root, use_videos=True)
+rng = np.random.default_rng(0)
+yy, xx = np.mgrid[0:64, 0:80]
+for ep in range(5):
+    for t in range(20 + 5 * ep):
+        cam = np.stack([(xx * 3 + t) % 256, (yy * 4 + 10 * ep) % 256, np.full_like(xx, 7 * t % 256)], -1).astype(np.uint8)
+        ds.add_frame({"observation.state": rng.normal(size=6).astype(np.float32),
+                      "action": rng.normal(size=6).astype(np.float32), "observation.images.cam": cam,
+                      "observation.images.wrist": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                      "task": "pick" if ep % 2 else "place"})
+    ds.save_episode()
+ds.finalize()
+"""
+
+
 def ours(root: str) -> dict[str, np.ndarray]:
     """Every frame of every episode as this project reads it, in LeRobot's keys and layouts (images (3, H, W))."""
     from datamodules.lerobot import LeRobotDataModule
@@ -77,9 +106,18 @@ def ours(root: str) -> dict[str, np.ndarray]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("datasets", nargs="+")
+    p.add_argument("datasets", nargs="*")
     p.add_argument("--lerobot-python", required=True, help="an interpreter with lerobot installed")
+    p.add_argument("--make-with-lerobot", metavar="DIR", default=None,
+                   help="first write a small dataset with LeRobot's own recorder (a video camera, an image camera, "
+                        "two tasks) into DIR and compare it too")
     args = p.parse_args()
+    if args.make_with_lerobot:
+        run = subprocess.run([args.lerobot_python, "-c", MAKE, args.make_with_lerobot], capture_output=True, text=True)
+        if run.returncode != 0:
+            print(f"LeRobot's recorder failed:\n{run.stderr[-2000:]}")
+            sys.exit(1)
+        args.datasets.append(args.make_with_lerobot)
     print(f"{'dataset':<40} {'version':<12} {'frames':>7}  feature                        max |LeRobot - ours|")
     for root in args.datasets:
         with tempfile.TemporaryDirectory() as tmp:
