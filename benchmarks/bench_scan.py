@@ -118,7 +118,8 @@ def main() -> None:
               f"{tp / tf:.2f}x | {tl * 1e3:.0f} | {tl / tp:.0f}x |", flush=True)
 
     torch.manual_seed(0)
-    model = MambaBackbone(BackboneConfig(d_model=256, n_layers=4, kernel=args.kernel)).to(args.device).eval()
+    model = MambaBackbone(BackboneConfig(d_model=256, n_layers=4, kernel=args.kernel,
+                                         **({"compile": True} if args.compile else {}))).to(args.device).eval()
     state = model.init_state(1, device=args.device)
     x1 = torch.randn(1, 256, device=args.device)
     with torch.inference_mode():

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtil.nn.mamba2 import Kernel, Mamba2, Mamba2State, check_input
+from mtil.nn.mamba2 import Kernel, Mamba2, Mamba2State, check_input, compiled_method
 from mtil.nn.norm import RMSNorm
 
 
@@ -144,6 +144,15 @@ class MambaBackbone(SequenceBackbone):
         self.d_model = cfg.d_model
         self.blocks = nn.ModuleList(MambaBlock(cfg) for _ in range(cfg.n_layers))
         self.norm_f = RMSNorm(cfg.d_model)
+        self.compile = cfg.compile  # step compiled whole (norms and residuals too: per layer pays ~5x less)
+        for block in self.blocks:
+            block.mixer.compile_step = False
+        self._compiled = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_compiled"] = None  # compiled functions belong to their process
+        return state
 
     def init_state(self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None) -> MambaBackboneState:
         return MambaBackboneState(tuple(b.mixer.init_state(batch_size, device, dtype) for b in self.blocks))
@@ -168,6 +177,11 @@ class MambaBackbone(SequenceBackbone):
     def step(self, x: Tensor, state: MambaBackboneState) -> tuple[Tensor, MambaBackboneState]:
         """x: (B, d_model) -> y: (B, d_model) and the new state."""
         self._check_input(x, 2, "step")
+        if getattr(self, "compile", False) and not (x.is_cuda and self.blocks[0].mixer._use_fused(x)):
+            return compiled_method(self, "_step", x)(x, state)
+        return self._step(x, state)
+
+    def _step(self, x: Tensor, state: MambaBackboneState) -> tuple[Tensor, MambaBackboneState]:
         new = []
         for block, s in zip(self.blocks, self._layer_states(state)):
             x, s = block.step(x, s)

@@ -39,6 +39,19 @@ def check_input(x: Tensor, rank: int, d_model: int, where: str) -> None:
         raise ValueError(f"{where}: expected x of shape {expected} with d_model={d_model}, got {tuple(x.shape)}")
 
 
+def compiled_method(module: nn.Module, name: str, x: Tensor):
+    """``torch.compile`` of ``module.<name>``, built on first use and kept on the module (not pickled with it:
+    see ``Mamba2.__getstate__``); refused with what to do where inductor cannot build kernels."""
+    compiled = module.__dict__.get("_compiled") or {}
+    if name not in compiled:
+        if x.device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "c++", "g++", "clang++") if c):
+            raise RuntimeError(f"{type(module).__name__}: compile: true needs a C++ compiler on a CPU (torch.compile's "
+                               "inductor builds C++ kernels); install one (apt-get install g++) or set compile: false")
+        compiled[name] = torch.compile(getattr(module, name), dynamic=False)
+        module.__dict__["_compiled"] = compiled
+    return compiled[name]
+
+
 class Mamba2State(NamedTuple):
     """Recurrent state of one layer: the conv window and the SSM state."""
 
@@ -87,6 +100,7 @@ class Mamba2(nn.Module):
         self.conv_dim = d_inner + 2 * ngroups * d_state
         self.kernel = kernel
         self.compile = compile  # the parallel pass through torch.compile (built on first use, per process)
+        self.compile_step = compile  # and step (a backbone that compiles its whole step turns this off)
         self._compiled = None
 
         self.in_proj = nn.Linear(d_model, 2 * d_inner + 2 * ngroups * d_state + nheads, bias=bias)
@@ -165,14 +179,7 @@ class Mamba2(nn.Module):
     def _compiled_fn(self, name: str, x: Tensor):
         """``torch.compile`` of method ``name``, built on first use (one graph per input shape: dynamic shapes do
         not lower for this layer on torch 2.14's inductor)."""
-        compiled = self.__dict__.setdefault("_compiled", None) or {}
-        if name not in compiled:
-            if x.device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "c++", "g++", "clang++") if c):
-                raise RuntimeError("Mamba2: compile: true needs a C++ compiler on a CPU (torch.compile's inductor "
-                                   "builds C++ kernels); install one (apt-get install g++) or set compile: false")
-            compiled[name] = torch.compile(getattr(self, name), dynamic=False)
-            self._compiled = compiled
-        return compiled[name]
+        return compiled_method(self, name, x)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -223,7 +230,7 @@ class Mamba2(nn.Module):
         """
         self._check_input(x, 2, "step")
         self.check_state(state, x.size(0))
-        if getattr(self, "compile", False) and not self._use_fused(x):
+        if getattr(self, "compile_step", False) and not self._use_fused(x):
             return self._compiled_fn("_step", x)(x, state)
         return self._step(x, state)
 
