@@ -44,9 +44,27 @@ def timed(fn, repeats: int, device: str) -> float:
     return sorted(times)[len(times) // 2]
 
 
-SIZES = {  # name -> (BackboneConfig arguments, batch, length)
-    "1 layer, d_model 128, d_state 32, headdim 32, block 64": (dict(d_model=128, n_layers=1, d_state=32, headdim=32, block_len=64), 4, 400),
-    "4 layers, d_model 256 (defaults)": (dict(d_model=256, n_layers=4), 8, 400),
+def interleaved(fns, repeats: int, device: str) -> list[float]:
+    """Median seconds of each of ``fns``, called in turn ``repeats`` times after a warm-up of each: on a shared
+    machine whose speed drifts, their ratio is then measured under the same conditions."""
+    for fn in fns:
+        fn()
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fn()
+            if device == "cuda":
+                torch.cuda.synchronize()
+            times[i].append(time.perf_counter() - t0)
+    return [sorted(t)[len(t) // 2] for t in times]
+
+
+SIZES = {  # short name -> (description, BackboneConfig arguments, batch, length)
+    "small": ("1 layer, d_model 128, d_state 32, headdim 32, block 64", dict(d_model=128, n_layers=1, d_state=32, headdim=32, block_len=64), 4, 400),
+    "default": ("4 layers, d_model 256 (defaults)", dict(d_model=256, n_layers=4), 8, 400),
 }
 
 
@@ -73,6 +91,8 @@ def floor_fn(model: MambaBackbone, batch: int, length: int, device: str):
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--sizes", nargs="*", default=list(SIZES), choices=list(SIZES), help="which sizes")
+    p.add_argument("--no-step", action="store_true", help="leave out the step latency")
     p.add_argument("--lengths", type=int, nargs="*", default=[], help="extra sequence lengths for the 4-layer size")
     p.add_argument("--device", default="cpu")
     p.add_argument("--kernel", default="torch", choices=["auto", "torch", "mamba_ssm"])
@@ -84,7 +104,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     if args.bf16:
         torch.autocast(args.device, dtype=torch.bfloat16).__enter__()
-    sizes = dict(SIZES)
+    sizes = {SIZES[k][0]: SIZES[k][1:] for k in args.sizes}
     for L in args.lengths:
         sizes[f"4 layers, d_model 256, L={L}"] = (dict(d_model=256, n_layers=4), 8, L)
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
@@ -111,12 +131,13 @@ def main() -> None:
             torch.stack(ys, 1).square().mean().backward()
 
         floor, flops = floor_fn(model, batch, length, args.device)
-        tf = timed(floor, args.repeats, args.device)
-        tp = timed(parallel, args.repeats, args.device)
+        tf, tp = interleaved([floor, parallel], args.repeats, args.device)  # the same conditions for both
         tl = timed(loop, 1 if length > 400 else max(1, args.repeats // 2), args.device)
         print(f"| {name} | {batch} x {length} | {tp * 1e3:.1f} | {tf * 1e3:.1f} | {flops / tf / 1e9:.0f} | "
               f"{tp / tf:.2f}x | {tl * 1e3:.0f} | {tl / tp:.0f}x |", flush=True)
 
+    if args.no_step:
+        return
     torch.manual_seed(0)
     model = MambaBackbone(BackboneConfig(d_model=256, n_layers=4, kernel=args.kernel,
                                          **({"compile": True} if args.compile else {}))).to(args.device).eval()
