@@ -100,3 +100,20 @@ def test_a_cpu_fit_with_cameras_says_what_the_encoders_cost_before_the_first_ste
     assert all(torch.equal(v, module.state_dict()[k]) for k, v in state.items())
     lowdim = MTILModule({"q": [3]}, 2, chunk_size=3, backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8})
     assert image_cost_note(lowdim, Data()) is None
+
+
+def test_a_padded_image_batch_trains_under_bf16_autocast():
+    """``trainer.precision: bf16-mixed`` on a CPU: the masked image features keep autocast's dtype (a float
+    buffer refused the bf16 features: ``Index put requires the source and destination dtypes match``)."""
+    torch.manual_seed(0)
+    enc = EncoderConfig(image_backbone="small_cnn", pool="spatial_softmax", crop=[76, 76], image_features=16, lowdim_hidden=8)
+    module = MTILModule({"agentview": [3, 84, 84], "eye_in_hand": [3, 84, 84], "q": [3]}, 2, chunk_size=3,
+                        backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8}, encoder=enc)
+    module.policy.normalizer.set_stats({"action": {"mean": torch.zeros(2), "std": torch.ones(2)},
+                                        "q": {"mean": torch.zeros(3), "std": torch.ones(3)}})
+    module.train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, *_ = module.model_step(padded_image_batch())
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for n, p in module.named_parameters() if "images" in n and p.requires_grad)

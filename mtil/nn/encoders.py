@@ -272,8 +272,9 @@ class ImageEncoder(nn.Module):
         if cached:
             return self.proj(images.float())
         if mask is not None:
-            out = images.new_zeros(*mask.shape, self.proj.out_features, dtype=self.proj.weight.dtype)
-            out[mask] = self(images[mask])
+            feats = self(images[mask])  # in the dtype autocast gives it (bf16 under bf16-mixed)
+            out = feats.new_zeros(*mask.shape, feats.size(-1))
+            out[mask] = feats
             return out
         lead = images.shape[:-3]
         frames = self._crop(images.reshape(-1, *images.shape[-3:]), random=self.training)  # (N, 3, H, W)
