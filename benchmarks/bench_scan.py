@@ -31,17 +31,7 @@ from mtil.nn import BackboneConfig, MambaBackbone
 
 def timed(fn, repeats: int, device: str) -> float:
     """Median seconds of ``repeats`` calls after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        fn()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    return sorted(times)[len(times) // 2]
+    return interleaved([fn], repeats, device)[0]
 
 
 def interleaved(fns, repeats: int, device: str) -> list[float]:

@@ -106,23 +106,21 @@ def fidelity(hdf5_dir: Path, root: Path) -> dict[str, float]:
     return {"mean_abs": abs_sum / n, "psnr": float(10 * np.log10(255**2 / mse)) if mse > 0 else float("inf")}
 
 
-class EpochTimes:
-    """Seconds of each training epoch (loading, forward, backward, optimiser; no validation)."""
+def epoch_timer():
+    """A Lightning callback keeping the seconds of each training epoch (loading, forward, backward, optimiser)."""
+    import lightning as L
 
-    def __new__(cls):
-        import lightning as L
+    class EpochTimes(L.Callback):
+        def __init__(self) -> None:
+            self.seconds: list[float] = []
 
-        class _Timer(L.Callback):
-            def __init__(self) -> None:
-                self.seconds: list[float] = []
+        def on_train_epoch_start(self, trainer, module) -> None:
+            self._t = time.perf_counter()
 
-            def on_train_epoch_start(self, trainer, module) -> None:
-                self._t = time.perf_counter()
+        def on_train_epoch_end(self, trainer, module) -> None:
+            self.seconds.append(time.perf_counter() - self._t)
 
-            def on_train_epoch_end(self, trainer, module) -> None:
-                self.seconds.append(time.perf_counter() - self._t)
-
-        return _Timer()
+    return EpochTimes()
 
 
 def train_epochs(data: list[str], train_size: list[int], epochs: int, workdir: Path, name: str) -> list[float]:
@@ -140,7 +138,7 @@ def train_epochs(data: list[str], train_size: list[int], epochs: int, workdir: P
             "--model.encoder.image_backbone", "small_cnn", "--model.encoder.pretrained", "false",
             "--model.encoder.image_features", "64", "--model.encoder.checkpointing", "false"]
     cli = cli_main(args, run=False)
-    timer = EpochTimes()
+    timer = epoch_timer()
     cli.trainer.callbacks.append(timer)
     cli.trainer.fit(cli.model, datamodule=cli.datamodule)
     return timer.seconds

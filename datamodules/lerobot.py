@@ -346,8 +346,7 @@ class LeRobotEpisodes(Dataset):
             keys = {self.action_key, "episode_index", *(k for k, _, _ in self.vectors.values())}
             keys |= {"timestamp"} if "timestamp" in self.folder.features else set()
             images = [k for k in self.cameras.values() if self.folder.dtype(k) == "image"]
-            table = read_parquet(path, sorted(keys | set(images)) if keys <= set(self.folder.features) | {"episode_index"}
-                                 else None, f"episode {ep}")
+            table = read_parquet(path, None, f"episode {ep}")
             cols: dict[str, Any] = {k: column_array(table, k, path) for k in keys}
             for k in images:
                 cols[k] = table.column(k).to_pylist()
