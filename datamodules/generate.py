@@ -166,6 +166,15 @@ def default_env_args(task: str, images: bool) -> dict[str, Any]:
     return {"env_name": task, "type": 1, "env_kwargs": kwargs, "env_version": robosuite.__version__}
 
 
+def failed_stage(task: str, stage_success: Sequence[bool]) -> str:
+    """The name of the first stage a failed episode did not reach (``STAGES`` of the robosuite wrapper)."""
+    from mtil.envs.robosuite_env import STAGES
+
+    names = [*STAGES.get(task, ([],))[0], "success"]
+    missed = next((i for i, ok in enumerate(stage_success) if not ok), len(stage_success) - 1)
+    return names[missed] if missed < len(names) else f"stage {missed}"
+
+
 def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool = False, seed: int = 0,
                        val_fraction: float = 0.1, max_attempts: int | None = None) -> dict[str, Any]:
     """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically."""
@@ -178,7 +187,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     keys = [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
     env = RobosuiteEnv(env_args, keys)
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    stats = {"task": task, "written": 0, "attempts": 0}
+    stats = {"task": task, "written": 0, "attempts": 0, "failed_at": {}}  # failed attempts by the stage they missed
     t0 = time.perf_counter()
     max_attempts = max_attempts or 2 * episodes + 10
     try:
@@ -208,6 +217,8 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                         success = info["success"]
                         break
                 if not success:
+                    missed = failed_stage(task, info.get("stage_success", [False]))
+                    stats["failed_at"][missed] = stats["failed_at"].get(missed, 0) + 1
                     continue
                 g = data.create_group(f"demo_{stats['written']}")
                 g.attrs["num_samples"] = len(actions)

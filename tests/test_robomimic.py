@@ -141,3 +141,27 @@ def test_bad_input_names_file_and_key(tmp_path):
         RobomimicDataModule(str(empty), obs_keys=["object"]).setup()
     with pytest.raises(FileNotFoundError, match="missing.hdf5"):
         _ = RobomimicDataModule(str(tmp_path / "missing.hdf5"), obs_keys=["object"]).obs_spec
+
+
+def test_square_rollouts_report_the_stage_they_reached():
+    """``info["stage_success"]``: grasp, lift, over the peg, success — latched, so a failure says where it stopped."""
+    from mtil.envs.robosuite_env import RobosuiteEnv
+    from mtil.envs.robosuite_scripted import scripted_actions
+
+    env = RobosuiteEnv({"env_name": "NutAssemblySquare", "env_kwargs": {"robots": ["Panda"]}}, ["object"])
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, info = env.step(np.zeros(7))
+    assert info["stage_success"] == [False, False, False, False]
+    env.reset(seed=0)  # the scripted policy succeeds on this seed
+    acts, seen = scripted_actions(env.raw), []
+    for _ in range(env.horizon):
+        _, _, term, trunc, info = env.step(next(acts))
+        seen.append(info["stage_success"])
+        if term or trunc:
+            break
+    assert seen[-1] == [True, True, True, True]
+    first = [next(i for i, s in enumerate(seen) if s[j]) for j in range(4)]
+    assert first == sorted(first) and len(set(first)) == 4  # reached one after another
+    assert all(a <= b for prev, now in zip(seen, seen[1:]) for a, b in zip(prev, now))  # never un-reached
+    env.close()

@@ -7,6 +7,8 @@
   and returned as (3, H, W) uint8.
 - Seeding: robosuite's placement samplers draw from NumPy's global generator, so ``reset(seed=s)`` seeds it.
 - ``info["success"]`` is the task's own ``_check_success()``; an episode ends at success, as in Robomimic.
+- ``info["stage_success"]``: the task's stages reached so far (``STAGES``), the last one the success, so a failed
+  rollout says where it failed (Square: grasped the nut, lifted it, held it over the peg, success).
 """
 
 from __future__ import annotations
@@ -24,6 +26,49 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # Robomimic's rollout horizons (ph datasets; mh uses 500, Transport mh 1100)
 HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmTransport": 700, "ToolHang": 700}
 ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
+
+
+def _grasped(env: Any, obj: Any) -> bool:
+    return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+
+
+def _body_z(env: Any, body_id: int) -> float:
+    return float(env.sim.data.body_xpos[body_id][2])
+
+
+def _lift_stages(env: Any, start: dict[str, float]) -> list[bool]:
+    return [_grasped(env, env.cube)]
+
+
+def _can_stages(env: Any, start: dict[str, float]) -> list[bool]:
+    can = env.objects[env.object_id]
+    body = env.obj_body_id[can.name]
+    return [_grasped(env, can), _grasped(env, can) and _body_z(env, body) > start["z"] + 0.05]
+
+
+def _square_stages(env: Any, start: dict[str, float]) -> list[bool]:
+    nut = env.nuts[0]
+    body = env.obj_body_id[nut.name]
+    nut_xy, peg_xy = env.sim.data.body_xpos[body][:2], env.sim.data.body_xpos[env.peg1_body_id][:2]
+    lifted = _body_z(env, body) > start["z"] + 0.05
+    return [_grasped(env, nut), _grasped(env, nut) and lifted, lifted and float(np.linalg.norm(nut_xy - peg_xy)) < 0.02]
+
+
+def _start(env: Any) -> dict[str, float]:
+    name = type(env).__name__
+    if name == "PickPlaceCan":
+        return {"z": _body_z(env, env.obj_body_id[env.objects[env.object_id].name])}
+    if name == "NutAssemblySquare":
+        return {"z": _body_z(env, env.obj_body_id[env.nuts[0].name])}
+    return {}
+
+
+# task -> (stage names before the success, predicate of the raw env now); a stage counts once reached
+STAGES = {
+    "Lift": (["grasp"], _lift_stages),
+    "PickPlaceCan": (["grasp", "lift"], _can_stages),
+    "NutAssemblySquare": (["grasp", "lift", "over peg"], _square_stages),
+}
 
 
 def image_keys(obs_keys: Sequence[str]) -> list[str]:
@@ -100,13 +145,20 @@ class RobosuiteEnv(gym.Env):
             np.random.seed(seed % 2**32)
         raw = self._env.reset()
         self.t = 0
+        self._stage_start = _start(self._env) if self.env_name in STAGES else {}
+        self._reached = [False] * len(STAGES[self.env_name][0]) if self.env_name in STAGES else []
         return self._format(raw), {"success": False}
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         raw, reward, _, _ = self._env.step(np.asarray(action, np.float64))
         self.t += 1
         success = bool(self._env._check_success())
-        return self._format(raw), float(reward), success, self.t >= self.horizon and not success, {"success": success}
+        info = {"success": success}
+        if self.env_name in STAGES:
+            now = STAGES[self.env_name][1](self._env, self._stage_start)
+            self._reached = [a or b for a, b in zip(self._reached, now)]
+            info["stage_success"] = [*self._reached, success]
+        return self._format(raw), float(reward), success, self.t >= self.horizon and not success, info
 
     def render(self) -> np.ndarray:
         return self.sim.render(camera_name="agentview", height=128, width=128)[::-1]
