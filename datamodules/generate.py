@@ -175,9 +175,19 @@ def failed_stage(task: str, stage_success: Sequence[bool]) -> str:
     return names[missed] if missed < len(names) else f"stage {missed}"
 
 
+# the action dimensions the scripted OSC policies steer: position (0-2) and yaw (5); roll and pitch stay 0
+SCRIPTED_DIMS = [0, 1, 2, 5]
+
+
 def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool = False, seed: int = 0,
-                       val_fraction: float = 0.1, max_attempts: int | None = None) -> dict[str, Any]:
-    """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically."""
+                       val_fraction: float = 0.1, max_attempts: int | None = None, action_noise: float = 0.0) -> dict[str, Any]:
+    """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically.
+
+    ``action_noise`` > 0 collects them DART-style (Laskey et al. 2017): the executed action is the scripted one plus
+    Gaussian noise of that standard deviation on the steered dimensions (``SCRIPTED_DIMS``, in the [-1, 1] action
+    units), while ``actions`` keeps the scripted policy's own, corrective label; the perturbed states teach the
+    learner to recover from its own drift. What was executed is kept in ``executed_actions``.
+    """
     from mtil.envs.robosuite_env import RobosuiteEnv
     from mtil.envs.robosuite_scripted import scripted_actions
 
@@ -187,6 +197,8 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     keys = [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
     env = RobosuiteEnv(env_args, keys)
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     stats = {"task": task, "written": 0, "attempts": 0, "failed_at": {}}  # failed attempts by the stage they missed
     t0 = time.perf_counter()
     max_attempts = max_attempts or 2 * episodes + 10
@@ -200,18 +212,23 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                 stats["attempts"] += 1
                 obs, _ = env.reset(seed=s)
                 acts = scripted_actions(env.raw)
+                noise = np.random.default_rng([seed, s, 1])  # its own stream: the env seeds NumPy's global one
                 rec = {k: [] for k in keys}
                 nxt = {k: [] for k in keys}
-                states, actions, rewards, success = [], [], [], False
+                states, actions, executed, rewards, success = [], [], [], [], False
                 for _ in range(env.horizon):
                     states.append(env.sim.get_state().flatten())
                     a = next(acts)
+                    run = a.copy()
+                    if action_noise:
+                        run[SCRIPTED_DIMS] = np.clip(a[SCRIPTED_DIMS] + noise.normal(0.0, action_noise, len(SCRIPTED_DIMS)), -1, 1)
                     for k in keys:
                         rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
-                    obs, r, term, trunc, info = env.step(a)
+                    obs, r, term, trunc, info = env.step(run)
                     for k in keys:
                         nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
                     actions.append(a)
+                    executed.append(run)
                     rewards.append(r)
                     if term or trunc:
                         success = info["success"]
@@ -224,6 +241,8 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                 g.attrs["num_samples"] = len(actions)
                 g.attrs["seed"] = s
                 g.create_dataset("actions", data=np.asarray(actions, np.float64))
+                if action_noise:
+                    g.create_dataset("executed_actions", data=np.asarray(executed, np.float64))
                 g.create_dataset("states", data=np.asarray(states))
                 g.create_dataset("rewards", data=np.asarray(rewards))
                 dones = np.zeros(len(actions), np.int64)
@@ -238,6 +257,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
             bar.close()
             data.attrs["total"] = total
             data.attrs["env_args"] = json.dumps(env_args)
+            data.attrs["action_noise"] = action_noise
             names = [f"demo_{i}" for i in range(stats["written"])]
             n_val = max(int(round(len(names) * val_fraction)), 1) if len(names) > 1 else 0
             rng = np.random.default_rng(seed)

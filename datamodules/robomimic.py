@@ -27,6 +27,8 @@ class RobomimicDataModule(TrajectoryDataModule):
         val_fraction, split_seed: the fallback split.
         generate_task, generate_episodes, generate_images: scripted generation when ``path`` does not exist
             (``Lift``, ``PickPlaceCan`` or ``NutAssemblySquare``).
+        generate_action_noise: DART-style noise on the executed actions of that generation (see
+            ``datamodules.generate.generate_robomimic``).
         horizon: rollout step limit (None: Robomimic's for the task).
         bucket: group demos of similar length into batches (less padding).
         augment_noise: training-time observation noise (see ``TrajectoryDataModule``).
@@ -48,6 +50,7 @@ class RobomimicDataModule(TrajectoryDataModule):
         horizon: int | None = None,
         bucket: bool = True,
         augment_noise: float = 0.0,
+        generate_action_noise: float = 0.0,
     ) -> None:
         super().__init__(list(obs_keys or LOWDIM_KEYS), None, batch_size, val_fraction, split_seed, num_workers, bucket,
                          augment_noise)
@@ -56,6 +59,7 @@ class RobomimicDataModule(TrajectoryDataModule):
         self.train_filter, self.valid_filter = train_filter, valid_filter
         self.generate_task, self.generate_episodes, self.generate_images = generate_task, generate_episodes, generate_images
         self.horizon = horizon
+        self.generate_action_noise = generate_action_noise
 
     def describe_source(self) -> str:
         return str(self.path)
@@ -65,7 +69,8 @@ class RobomimicDataModule(TrajectoryDataModule):
 
     def generate(self) -> None:
         print(f"{self.path} does not exist: generating {self.generate_episodes} scripted {self.generate_task} demonstrations ...")
-        generate_robomimic(self.generate_task, self.generate_episodes, self.path, images=self.generate_images)
+        generate_robomimic(self.generate_task, self.generate_episodes, self.path, images=self.generate_images,
+                           action_noise=self.generate_action_noise)
 
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         """From the file, or, before generation, from the generator."""

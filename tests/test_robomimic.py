@@ -165,3 +165,22 @@ def test_square_rollouts_report_the_stage_they_reached():
     assert first == sorted(first) and len(set(first)) == 4  # reached one after another
     assert all(a <= b for prev, now in zip(seen, seen[1:]) for a, b in zip(prev, now))  # never un-reached
     env.close()
+
+
+def test_noisy_collection_executes_perturbed_actions_and_records_the_scripted_label(tmp_path):
+    """DART-style generation: the labels are the scripted policy's, the executed actions differ on the steered
+    dimensions only, and the states recorded are the perturbed trajectory's."""
+    clean, noisy = tmp_path / "clean.hdf5", tmp_path / "noisy.hdf5"
+    generate_robomimic("Lift", 1, clean)
+    stats = generate_robomimic("Lift", 1, noisy, action_noise=0.2)
+    assert stats["written"] == 1
+    with h5py.File(noisy, "r") as f, h5py.File(clean, "r") as c:
+        assert f["data"].attrs["action_noise"] == 0.2 and "executed_actions" not in c["data/demo_0"]
+        label, run = f["data/demo_0/actions"][()], f["data/demo_0/executed_actions"][()]
+        diff = np.abs(label - run).max(axis=0)
+        assert (diff[[0, 1, 2, 5]] > 0.05).all() and (diff[[3, 4, 6]] == 0).all()
+        assert np.abs(run).max() <= 1
+        n = min(len(label), c["data/demo_0/actions"].shape[0])
+        assert not np.allclose(f["data/demo_0/obs/robot0_eef_pos"][:n], c["data/demo_0/obs/robot0_eef_pos"][:n])
+    with pytest.raises(ValueError, match="action_noise"):
+        generate_robomimic("Lift", 1, tmp_path / "bad.hdf5", action_noise=-1)

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--out", required=True, help="the HDF5 file (written atomically)")
     rm.add_argument("--images", action="store_true", help="also store agentview and eye-in-hand 84x84 images")
     rm.add_argument("--seed", type=int, default=0)
+    rm.add_argument("--action_noise", type=float, default=0.0,
+                    help="DART-style collection: Gaussian noise of this std on the executed position and yaw actions, "
+                         "the scripted (corrective) action recorded as the label")
     return p
 
 
@@ -55,7 +58,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.benchmark == "robomimic":
         from datamodules.generate import generate_robomimic
 
-        stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed)
+        stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed,
+                                   action_noise=args.action_noise)
         print(json.dumps(stats, indent=1))
         return stats
     raise SystemExit(f"unknown benchmark {args.benchmark!r}")
