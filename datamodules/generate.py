@@ -180,13 +180,16 @@ SCRIPTED_DIMS = [0, 1, 2, 5]
 
 
 def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool = False, seed: int = 0,
-                       val_fraction: float = 0.1, max_attempts: int | None = None, action_noise: float = 0.0) -> dict[str, Any]:
+                       val_fraction: float = 0.1, max_attempts: int | None = None, action_noise: float = 0.0,
+                       clean_finish: bool = True) -> dict[str, Any]:
     """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically.
 
     ``action_noise`` > 0 collects them DART-style (Laskey et al. 2017): the executed action is the scripted one plus
     Gaussian noise of that standard deviation on the steered dimensions (``SCRIPTED_DIMS``, in the [-1, 1] action
     units), while ``actions`` keeps the scripted policy's own, corrective label; the perturbed states teach the
-    learner to recover from its own drift. What was executed is kept in ``executed_actions``.
+    learner to recover from its own drift. What was executed is kept in ``executed_actions``. With
+    ``clean_finish`` the noise stops once the task's last stage before success is reached (Square: the nut over the
+    peg), so the final placement is demonstrated unperturbed: noise there spoilt it (RESULTS.md §15b).
     """
     from mtil.envs.robosuite_env import RobosuiteEnv
     from mtil.envs.robosuite_scripted import scripted_actions
@@ -215,12 +218,12 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                 noise = np.random.default_rng([seed, s, 1])  # its own stream: the env seeds NumPy's global one
                 rec = {k: [] for k in keys}
                 nxt = {k: [] for k in keys}
-                states, actions, executed, rewards, success = [], [], [], [], False
+                states, actions, executed, rewards, success, finishing = [], [], [], [], False, False
                 for _ in range(env.horizon):
                     states.append(env.sim.get_state().flatten())
                     a = next(acts)
                     run = a.copy()
-                    if action_noise:
+                    if action_noise and not (clean_finish and finishing):
                         run[SCRIPTED_DIMS] = np.clip(a[SCRIPTED_DIMS] + noise.normal(0.0, action_noise, len(SCRIPTED_DIMS)), -1, 1)
                     for k in keys:
                         rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
@@ -229,6 +232,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                         nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
                     actions.append(a)
                     executed.append(run)
+                    finishing = finishing or all(info.get("stage_success", [False])[:-1] or [False])
                     rewards.append(r)
                     if term or trunc:
                         success = info["success"]
@@ -258,6 +262,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
             data.attrs["total"] = total
             data.attrs["env_args"] = json.dumps(env_args)
             data.attrs["action_noise"] = action_noise
+            data.attrs["action_noise_clean_finish"] = clean_finish
             names = [f"demo_{i}" for i in range(stats["written"])]
             n_val = max(int(round(len(names) * val_fraction)), 1) if len(names) > 1 else 0
             rng = np.random.default_rng(seed)

@@ -243,3 +243,18 @@ def test_validate_and_predict_from_checkpoint(workdir):
     cli = cli_main(["predict", *base, "--ckpt_path", str(ckpt), "--trainer.logger", "false"])
     preds = cli.trainer.predict_loop.predictions
     assert preds and preds[0].ndim == 4 and preds[0].shape[2:] == (8, 2)  # (B, L, K, A)
+
+
+@pytest.mark.parametrize("config, data", [
+    ("act_insertion_lowdim.yaml", ["--data.init_args.data_dir", "data/ins", "--data.init_args.num_episodes", "2"]),
+    ("act_lowdim.yaml", ["--data.init_args.data_dir", "data/cube", "--data.init_args.num_episodes", "2"]),
+    ("robomimic_square.yaml", ["--data.init_args.path", "data/square.hdf5", "--data.init_args.generate_episodes", "2"]),
+])
+def test_paper_number_configs_generate_train_a_step_and_roll_out(workdir, config, data):
+    """The configs whose defaults RESULTS §15b sets: their data is generated, a step trains, a rollout runs."""
+    cli = cli_main(["fit", "--config", str(REPO / "conf" / config), "--trainer.logger", "false", "--trainer.max_steps", "1",
+                    "--trainer.enable_progress_bar", "false", "--trainer.callbacks.episodes", "1",
+                    "--trainer.callbacks.max_steps", "5", "--checkpoint.root_dir", "ck", *data])
+    assert cli.trainer.global_step == 1
+    rollouts = next(cb for cb in cli.trainer.callbacks if type(cb).__name__ == "RolloutCallback")
+    assert rollouts.last["completed"] == 1 and rollouts.last["errors"] == 0

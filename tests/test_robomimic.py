@@ -169,7 +169,8 @@ def test_square_rollouts_report_the_stage_they_reached():
 
 def test_noisy_collection_executes_perturbed_actions_and_records_the_scripted_label(tmp_path):
     """DART-style generation: the labels are the scripted policy's, the executed actions differ on the steered
-    dimensions only, and the states recorded are the perturbed trajectory's."""
+    dimensions only (and not after the last stage before success), and the states recorded are the perturbed
+    trajectory's."""
     clean, noisy = tmp_path / "clean.hdf5", tmp_path / "noisy.hdf5"
     generate_robomimic("Lift", 1, clean)
     stats = generate_robomimic("Lift", 1, noisy, action_noise=0.2)
@@ -180,6 +181,8 @@ def test_noisy_collection_executes_perturbed_actions_and_records_the_scripted_la
         diff = np.abs(label - run).max(axis=0)
         assert (diff[[0, 1, 2, 5]] > 0.05).all() and (diff[[3, 4, 6]] == 0).all()
         assert np.abs(run).max() <= 1
+        assert np.array_equal(label[-10:], run[-10:])  # clean finish: no noise once the cube is grasped
+        assert f["data"].attrs["action_noise_clean_finish"]
         n = min(len(label), c["data/demo_0/actions"].shape[0])
         assert not np.allclose(f["data/demo_0/obs/robot0_eef_pos"][:n], c["data/demo_0/obs/robot0_eef_pos"][:n])
     with pytest.raises(ValueError, match="action_noise"):

@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--action_noise", type=float, default=0.0,
                     help="DART-style collection: Gaussian noise of this std on the executed position and yaw actions, "
                          "the scripted (corrective) action recorded as the label")
+    rm.add_argument("--noisy_finish", action="store_true",
+                    help="keep the noise on after the last stage before success (default: the final placement is clean)")
     return p
 
 
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         from datamodules.generate import generate_robomimic
 
         stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed,
-                                   action_noise=args.action_noise)
+                                   action_noise=args.action_noise, clean_finish=not args.noisy_finish)
         print(json.dumps(stats, indent=1))
         return stats
     raise SystemExit(f"unknown benchmark {args.benchmark!r}")
