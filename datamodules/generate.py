@@ -189,7 +189,8 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     units), while ``actions`` keeps the scripted policy's own, corrective label; the perturbed states teach the
     learner to recover from its own drift. What was executed is kept in ``executed_actions``. With
     ``clean_finish`` the noise stops once the task's last stage before success is reached (Square: the nut over the
-    peg), so the final placement is demonstrated unperturbed: noise there spoilt it (RESULTS.md §15b).
+    peg), so the final placement is demonstrated unperturbed (on Square it made no measured difference to the
+    learned policy: RESULTS.md §15b, S4 and S6).
     """
     from mtil.envs.robosuite_env import RobosuiteEnv
     from mtil.envs.robosuite_scripted import scripted_actions
