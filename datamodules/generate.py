@@ -170,9 +170,7 @@ def failed_stage(task: str, stage_success: Sequence[bool]) -> str:
     """The name of the first stage a failed episode did not reach (``STAGES`` of the robosuite wrapper)."""
     from mtil.envs.robosuite_env import STAGES
 
-    names = [*STAGES.get(task, ([],))[0], "success"]
-    missed = next((i for i, ok in enumerate(stage_success) if not ok), len(stage_success) - 1)
-    return names[missed] if missed < len(names) else f"stage {missed}"
+    return [*STAGES.get(task, ([],))[0], "success"][list(stage_success).index(False)]
 
 
 # the action dimensions the scripted OSC policies steer: position (0-2) and yaw (5); roll and pitch stay 0
@@ -233,7 +231,8 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                         nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
                     actions.append(a)
                     executed.append(run)
-                    finishing = finishing or all(info.get("stage_success", [False])[:-1] or [False])
+                    before = info.get("stage_success", [False])[:-1]  # latched: the stages before success
+                    finishing = bool(before) and all(before)
                     rewards.append(r)
                     if term or trunc:
                         success = info["success"]

@@ -28,46 +28,22 @@ HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmT
 ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
 
-def _grasped(env: Any, obj: Any) -> bool:
-    return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+def _stages(env: Any, obj: Any, z0: float) -> list[bool]:
+    """Grasped, lifted 5 cm while grasped, and (Square) lifted with its centre within 2 cm of the peg's axis."""
+    xyz = env.sim.data.body_xpos[env.sim.model.body_name2id(obj.root_body)]
+    grasped = bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
+    lifted = float(xyz[2]) > z0 + 0.05
+    if type(env).__name__ != "NutAssemblySquare":
+        return [grasped, grasped and lifted]
+    peg_xy = env.sim.data.body_xpos[env.peg1_body_id][:2]
+    return [grasped, grasped and lifted, lifted and float(np.linalg.norm(xyz[:2] - peg_xy)) < 0.02]
 
 
-def _body_z(env: Any, body_id: int) -> float:
-    return float(env.sim.data.body_xpos[body_id][2])
-
-
-def _lift_stages(env: Any, start: dict[str, float]) -> list[bool]:
-    return [_grasped(env, env.cube)]
-
-
-def _can_stages(env: Any, start: dict[str, float]) -> list[bool]:
-    can = env.objects[env.object_id]
-    body = env.obj_body_id[can.name]
-    return [_grasped(env, can), _grasped(env, can) and _body_z(env, body) > start["z"] + 0.05]
-
-
-def _square_stages(env: Any, start: dict[str, float]) -> list[bool]:
-    nut = env.nuts[0]
-    body = env.obj_body_id[nut.name]
-    nut_xy, peg_xy = env.sim.data.body_xpos[body][:2], env.sim.data.body_xpos[env.peg1_body_id][:2]
-    lifted = _body_z(env, body) > start["z"] + 0.05
-    return [_grasped(env, nut), _grasped(env, nut) and lifted, lifted and float(np.linalg.norm(nut_xy - peg_xy)) < 0.02]
-
-
-def _start(env: Any) -> dict[str, float]:
-    name = type(env).__name__
-    if name == "PickPlaceCan":
-        return {"z": _body_z(env, env.obj_body_id[env.objects[env.object_id].name])}
-    if name == "NutAssemblySquare":
-        return {"z": _body_z(env, env.obj_body_id[env.nuts[0].name])}
-    return {}
-
-
-# task -> (stage names before the success, predicate of the raw env now); a stage counts once reached
+# task -> (stage names before the success, the object they follow); a stage counts once reached
 STAGES = {
-    "Lift": (["grasp"], _lift_stages),
-    "PickPlaceCan": (["grasp", "lift"], _can_stages),
-    "NutAssemblySquare": (["grasp", "lift", "over peg"], _square_stages),
+    "Lift": (["grasp"], lambda e: e.cube),
+    "PickPlaceCan": (["grasp", "lift"], lambda e: e.objects[e.object_id]),
+    "NutAssemblySquare": (["grasp", "lift", "over peg"], lambda e: e.nuts[0]),
 }
 
 
@@ -145,8 +121,12 @@ class RobosuiteEnv(gym.Env):
             np.random.seed(seed % 2**32)
         raw = self._env.reset()
         self.t = 0
-        self._stage_start = _start(self._env) if self.env_name in STAGES else {}
-        self._reached = [False] * len(STAGES[self.env_name][0]) if self.env_name in STAGES else []
+        self._reached: list[bool] = []
+        if self.env_name in STAGES:
+            names, obj = STAGES[self.env_name]
+            self._tracked = obj(self._env)
+            self._z0 = float(self.sim.data.body_xpos[self.sim.model.body_name2id(self._tracked.root_body)][2])
+            self._reached = [False] * len(names)
         return self._format(raw), {"success": False}
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
@@ -155,7 +135,7 @@ class RobosuiteEnv(gym.Env):
         success = bool(self._env._check_success())
         info = {"success": success}
         if self.env_name in STAGES:
-            now = STAGES[self.env_name][1](self._env, self._stage_start)
+            now = _stages(self._env, self._tracked, self._z0)[: len(self._reached)]
             self._reached = [a or b for a, b in zip(self._reached, now)]
             info["stage_success"] = [*self._reached, success]
         return self._format(raw), float(reward), success, self.t >= self.horizon and not success, info
