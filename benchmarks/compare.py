@@ -1,9 +1,10 @@
 """MTIL against its baselines under the paper's protocol, through the real CLI.
 
 Every (method, task) pair is trained with ``python -m mtil fit`` for each seed (the paper's 100, 200, 300), the
-checkpoint with the minimum ``val/loss`` is evaluated with ``python -m mtil evaluate`` over 50 seeded rollouts
-(the same episode seeds for every method), and the table has the paper's shape: method | history | success per
-task (mean ± std over seeds, and the 95% Wilson interval of all rollouts pooled), with the training time per run.
+checkpoint with the minimum ``val/loss`` (Robomimic: the final one, as the paper and robomimic report) is
+evaluated with ``python -m mtil evaluate`` over 50 seeded rollouts (the same episode seeds for every method), and
+the table has the paper's shape: method | history | success per task (mean ± std over seeds, and the 95% Wilson
+interval of all rollouts pooled), with the training time per run.
 Every fit is an MLflow run nested under one parent run of the comparison (experiment ``compare``).
 
 Resumable: finished runs are read back from ``<workdir>/runs.jsonl`` and skipped; a fit that was cut continues
@@ -68,6 +69,7 @@ METHODS: dict[str, tuple[str, dict[str, list[str]]]] = {
     "Diffusion Policy": ("2", baseline("dp")),
 }
 TASKS = list(next(iter(METHODS.values()))[1])
+FINAL_CHECKPOINT = {"robomimic_lift", "robomimic_can", "robomimic_square"}  # the paper's Robomimic protocol: the last epoch
 SLUG = {"MTIL full (Mamba-2)": "mtil", "MTIL 10-step window": "mtil-w10", "MTIL Markovian": "mtil-markov",
         "Transformer full": "transformer", "LSTM full": "lstm", "ACT": "act", "Diffusion Policy": "dp"}
 
@@ -213,7 +215,8 @@ def main() -> None:
         t0 = time.perf_counter()
         cli = cli_main(argv)
         train_s = time.perf_counter() - t0
-        best = cli.trainer.checkpoint_callback.best_model_path
+        ckpt = cli.trainer.checkpoint_callback
+        best = ckpt.last_model_path if task in FINAL_CHECKPOINT else ckpt.best_model_path
         eval_argv = ["--ckpt_path", best, "--episodes", str(args.episodes), "--seed", "0", "--output", f"eval/{tag}.json"]
         print(f"  python -m mtil evaluate {shlex.join(eval_argv)}", flush=True)
         summary = evaluate(eval_argv)
