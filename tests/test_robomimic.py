@@ -187,3 +187,28 @@ def test_noisy_collection_executes_perturbed_actions_and_records_the_scripted_la
         assert not np.allclose(f["data/demo_0/obs/robot0_eef_pos"][:n], c["data/demo_0/obs/robot0_eef_pos"][:n])
     with pytest.raises(ValueError, match="action_noise"):
         generate_robomimic("Lift", 1, tmp_path / "bad.hdf5", action_noise=-1)
+
+
+def test_square_expert_benchmark_at_its_defaults_is_the_scripted_expert():
+    """benchmarks/square_expert.py with no change runs the same episode as ``scripted_actions`` (same end, same
+    step), and measures the nut's tilt in the grasp."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    from square_expert import attempt
+
+    from mtil.envs.robosuite_env import RobosuiteEnv
+    from mtil.envs.robosuite_scripted import scripted_actions
+
+    env = RobosuiteEnv({"env_name": "NutAssemblySquare", "env_kwargs": {"robots": ["Panda"]}}, ["object"])
+    env.reset(seed=3)
+    acts = scripted_actions(env.raw)
+    for steps in range(1, env.horizon + 1):
+        _, _, term, trunc, info = env.step(next(acts))
+        if term or trunc:
+            break
+    row = attempt(env, 3, carry_gain=12.0, level=0.0, closed_loop=False)
+    env.close()
+    assert row["success"] == info["success"] and row["steps"] == steps
+    assert 0.0 <= row["tilt_lift"] < 90.0 and 0.0 <= row["tilt_release"] < 90.0
