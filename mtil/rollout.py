@@ -272,11 +272,16 @@ def run_episodes_parallel(
     return head + [results[s] for s in seeds], frames
 
 
+def first_missed(stage_success: Sequence[bool]) -> str:
+    """A failed episode's stopping point, 1-based like the stage columns: "stage 3 not reached"."""
+    return f"stage {next((j for j, s in enumerate(stage_success) if not s), len(stage_success)) + 1} not reached"
+
+
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     """Success rate with a 95% Wilson interval, per-stage success, mean return and length, over the episodes that
     ran to the end; errored episodes are counted in ``errors`` and never as failures. With every episode errored,
     the rates are None (there is no result, not a 0 % one). ``failures`` counts the environment's reasons for the
-    completed episodes that failed (``info["failure"]``; "unknown" where it gives none)."""
+    completed episodes that failed (``info["failure"]``; where it gives none, the first stage not reached)."""
     ok = [r for r in results if r.error is None]
     n = len(ok)
     k = sum(r.success for r in ok)
@@ -290,7 +295,7 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         ci = [max(centre - half, 0.0), min(centre + half, 1.0)]
     n_stages = max((len(r.stage_success) for r in ok), default=0)
     stage = [sum(r.stage_success[j] for r in ok if len(r.stage_success) > j) / n for j in range(n_stages)] if n else []
-    failures = Counter((r.failure or "unknown") for r in ok if not r.success)
+    failures = Counter((r.failure or first_missed(r.stage_success)) for r in ok if not r.success)
     flag_names = sorted({k for r in ok for k in r.flags})
     flag_rates = {f"{k}_rate": sum(r.flags.get(k, False) for r in ok) / n for k in flag_names} if n else {}
     return {

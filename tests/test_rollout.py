@@ -65,6 +65,15 @@ def test_success_rate_counts_only_completed_episodes():
     assert s["completed"] == 2 and s["errors"] == 1 and s["success_rate"] == 0.5
 
 
+def test_failures_without_a_reason_are_counted_by_the_first_stage_missed():
+    from mtil.rollout import EpisodeResult
+
+    s = summarize([EpisodeResult(0, stage_success=[True, True, False, False]), EpisodeResult(1, stage_success=[True, False, False, False]),
+                   EpisodeResult(2, stage_success=[True, True, False, False]), EpisodeResult(3, stage_success=[False]),
+                   EpisodeResult(4, stage_success=[False], failure="dropped it"), EpisodeResult(5, success=True, stage_success=[True])])
+    assert s["failures"] == {"stage 3 not reached": 2, "stage 2 not reached": 1, "stage 1 not reached": 1, "dropped it": 1}
+
+
 def test_dead_worker_is_reported_with_its_exit():
     p = tiny_policy()
     results, _ = run_episodes_parallel(p, partial(DyingEnv, "cue"), [0, 1], num_workers=1, timeout_s=60)

@@ -199,4 +199,4 @@ def describe_summary(path: Path, s: dict[str, Any]) -> str:
     return (f"{path}: success {s['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}) over {s['completed']} completed episodes; "
             f"{extra}stages {[round(x, 3) for x in s['stage_success']]}; mean return {s['mean_return']:.3f}; "
             f"mean length {s['mean_length']:.1f}; errors {s['errors']} of {s['episodes']}; {s['seconds']:.1f} s"
-            + "".join(f"\n  failed {n}x: {reason}" for reason, n in s.get("failures", {}).items() if reason != "unknown"))
+            + "".join(f"\n  failed {n}x: {reason}" for reason, n in s.get("failures", {}).items()))
