@@ -61,16 +61,11 @@ def attempt(env: RobosuiteEnv, seed: int, carry_gain: float, level: float, close
     for i, p in enumerate(phases):
         gain = carry_gain if SQUARE <= i <= RELEASE else 12.0
         for k in range(p.max_steps):
-            delta = p.target(e) - rs.eef_pos(e)
-            yaw_err = rs.wrap(p.yaw(e) - rs.eef_yaw(e)) if p.yaw is not None else 0.0
-            if k >= p.min_steps and np.linalg.norm(delta) < p.tol and abs(yaw_err) < 0.05:
+            a = rs.phase_action(e, p, k, gain)
+            if a is None:
                 break
-            a = np.zeros(e.action_dim)
-            a[:3] = np.clip(gain * delta, -1, 1)
-            a[5] = np.clip(3.0 * yaw_err, -1, 1)
             if level and LIFT <= i <= RELEASE:  # turn the gripper so that the nut's z axis comes up to the world's
                 a[3:5] = np.clip(level * np.cross(tilt(e, nut_id)[1], [0.0, 0.0, 1.0])[:2], -1, 1)
-            a[-1] = p.gripper
             _, _, term, trunc, info = env.step(a)
             steps += 1
             if done := term or trunc:

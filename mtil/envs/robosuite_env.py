@@ -28,9 +28,9 @@ HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmT
 ROBOSUITE_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE
 
 
-def _stages(env: Any, obj: Any, z0: float) -> list[bool]:
+def _stages(env: Any, obj: Any, body: int, z0: float) -> list[bool]:
     """Grasped, lifted 5 cm while grasped, and (Square) lifted with its centre within 2 cm of the peg's axis."""
-    xyz = env.sim.data.body_xpos[env.sim.model.body_name2id(obj.root_body)]
+    xyz = env.sim.data.body_xpos[body]
     grasped = bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj))
     lifted = float(xyz[2]) > z0 + 0.05
     if type(env).__name__ != "NutAssemblySquare":
@@ -125,7 +125,8 @@ class RobosuiteEnv(gym.Env):
         if self.env_name in STAGES:
             names, obj = STAGES[self.env_name]
             self._tracked = obj(self._env)
-            self._z0 = float(self.sim.data.body_xpos[self.sim.model.body_name2id(self._tracked.root_body)][2])
+            self._body = self.sim.model.body_name2id(self._tracked.root_body)  # looked up once, read every step
+            self._z0 = float(self.sim.data.body_xpos[self._body][2])
             self._reached = [False] * len(names)
         return self._format(raw), {"success": False}
 
@@ -135,7 +136,7 @@ class RobosuiteEnv(gym.Env):
         success = bool(self._env._check_success())
         info = {"success": success}
         if self.env_name in STAGES:
-            now = _stages(self._env, self._tracked, self._z0)[: len(self._reached)]
+            now = _stages(self._env, self._tracked, self._body, self._z0)[: len(self._reached)]
             self._reached = [a or b for a, b in zip(self._reached, now)]
             info["stage_success"] = [*self._reached, success]
         return self._format(raw), float(reward), success, self.t >= self.horizon and not success, info

@@ -116,6 +116,19 @@ SCRIPTS: dict[str, Callable[[object], list[Phase]]] = {
 }
 
 
+def phase_action(env: object, phase: Phase, step: int, gain: float = 12.0) -> np.ndarray | None:
+    """The OSC action of ``phase`` at its ``step``-th step, or None once the phase has reached its target."""
+    delta = phase.target(env) - eef_pos(env)
+    yaw_err = wrap(phase.yaw(env) - eef_yaw(env)) if phase.yaw is not None else 0.0
+    if step >= phase.min_steps and np.linalg.norm(delta) < phase.tol and abs(yaw_err) < 0.05:
+        return None
+    action = np.zeros(env.action_dim)
+    action[:3] = np.clip(gain * delta, -1.0, 1.0)
+    action[5] = np.clip(3.0 * yaw_err, -1.0, 1.0)  # rotation about the base z axis
+    action[-1] = phase.gripper
+    return action
+
+
 def scripted_actions(env: object, gain: float = 12.0) -> Iterator[np.ndarray]:
     """Yields OSC actions for ``env`` (the raw robosuite env, after reset) until its script ends."""
     name = type(env).__name__
@@ -123,15 +136,9 @@ def scripted_actions(env: object, gain: float = 12.0) -> Iterator[np.ndarray]:
         raise ValueError(f"no scripted policy for {name!r}; available: {sorted(SCRIPTS)}")
     for phase in SCRIPTS[name](env):
         for step in range(phase.max_steps):
-            target = phase.target(env)
-            delta = target - eef_pos(env)
-            yaw_err = wrap(phase.yaw(env) - eef_yaw(env)) if phase.yaw is not None else 0.0
-            if step >= phase.min_steps and np.linalg.norm(delta) < phase.tol and abs(yaw_err) < 0.05:
+            action = phase_action(env, phase, step, gain)
+            if action is None:
                 break
-            action = np.zeros(env.action_dim)
-            action[:3] = np.clip(gain * delta, -1.0, 1.0)
-            action[5] = np.clip(3.0 * yaw_err, -1.0, 1.0)  # rotation about the base z axis
-            action[-1] = phase.gripper
             yield action
     while True:  # hold still with the last gripper command
         action = np.zeros(env.action_dim)
