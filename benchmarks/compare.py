@@ -69,7 +69,7 @@ METHODS: dict[str, tuple[str, dict[str, list[str]]]] = {
     "Diffusion Policy": ("2", baseline("dp")),
 }
 TASKS = list(next(iter(METHODS.values()))[1])
-FINAL_CHECKPOINT = {"robomimic_lift", "robomimic_can", "robomimic_square"}  # the paper's Robomimic protocol: the last epoch
+FINAL_CHECKPOINT = {t for t in TASKS if t.startswith("robomimic_")}  # the paper's Robomimic protocol: the last epoch
 SLUG = {"MTIL full (Mamba-2)": "mtil", "MTIL 10-step window": "mtil-w10", "MTIL Markovian": "mtil-markov",
         "Transformer full": "transformer", "LSTM full": "lstm", "ACT": "act", "Diffusion Policy": "dp"}
 
