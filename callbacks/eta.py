@@ -55,11 +55,11 @@ def image_cost_note(pl_module: L.LightningModule, datamodule: Any) -> str | None
         enc.train(was)
     shape = "x".join(str(d) for d in spec[next(iter(images))][1:])
     n = len(images)
-    text = f"images     ~{seconds:.3g} s of encoder time per step ({n} camera{'s' if n != 1 else ''}, {shape}, forward + backward estimated)"
+    text = f"images     ~{seconds:.3g} s of encoder time per time step ({n} camera{'s' if n != 1 else ''}, {shape}, forward + backward estimated)"
     lengths = getattr(getattr(datamodule, "train_set", None), "lengths", None)
     if callable(lengths):
         steps = sum(lengths())
-        text += f": {steps} steps per epoch ~ {duration(seconds * steps)} per epoch for the encoders alone"
+        text += f": {steps} time steps per epoch ~ {duration(seconds * steps)} per epoch for the encoders alone"
     return text
 
 

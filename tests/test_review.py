@@ -31,6 +31,9 @@ def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
     assert f"open       mlflow ui --backend-store-uri sqlite:///{workdir}/mlflow.db, then " \
            f"http://127.0.0.1:5000/#/experiments/{run.info.experiment_id}/runs/{rid}?workflowType=machine_learning" in text
     assert f"evaluate   python -m mtil evaluate --ckpt_path {best.group(3)} --episodes 50" in text
+    memory = re.search(r"memory     peak ([\d.]+) GB \(this process[^)]*\); this process alone: ([\d.]+) GB resident at most", text)
+    assert memory and 0.1 < float(memory.group(2)) < 20 and float(run.data.tags["peak_memory_gb"]) == float(memory.group(1))
+    assert run.data.tags["peak_rss_main_gb"] == memory.group(2)
     # after its first steps the fit said what the whole of it would take
     out = "\n".join(capsys_out)
     pace = re.search(r"pace       ([\d.e-]+) s/step on cpu \(\d+ threads?\) over 5 steps: an epoch \(3 steps\) ~ \d+ s, 1 epoch ~", out)

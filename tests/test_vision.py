@@ -95,7 +95,7 @@ def test_a_cpu_fit_with_cameras_says_what_the_encoders_cost_before_the_first_ste
 
     rng, state = torch.get_rng_state(), {k: v.clone() for k, v in module.state_dict().items()}
     note = image_cost_note(module, Data())
-    assert note.startswith("images     ~") and "(1 camera, 84x84, forward + backward estimated)" in note and "120 steps per epoch ~" in note
+    assert note.startswith("images     ~") and "(1 camera, 84x84, forward + backward estimated)" in note and "120 time steps per epoch ~" in note
     assert torch.equal(torch.get_rng_state(), rng) and module.training  # nothing drawn, nothing changed
     assert all(torch.equal(v, module.state_dict()[k]) for k, v in state.items())
     lowdim = MTILModule({"q": [3]}, 2, chunk_size=3, backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8})
@@ -117,3 +117,25 @@ def test_a_padded_image_batch_trains_under_bf16_autocast():
     loss.backward()
     assert torch.isfinite(loss)
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for n, p in module.named_parameters() if "images" in n and p.requires_grad)
+
+
+@pytest.mark.parametrize("config, data, frame", [
+    ("act_cpu.yaml", ["--data.init_args.data_dir", "data/cube96", "--data.init_args.num_episodes", "2"], (3, 96, 128)),
+    ("robomimic_lift_image.yaml", ["--data.init_args.path", "data/lift_image.hdf5",
+                                   "--data.init_args.generate_episodes", "2"], (3, 84, 84)),
+])
+def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, config, data, frame):
+    """The image configs sized for a CPU (bf16 autocast, crops, spatial softmax): frames are generated at the
+    training resolution, a step trains, and a rollout runs through the same encoder (the policy refuses frames
+    of another shape)."""
+    from conftest import REPO
+    from mtil.cli import cli_main
+
+    cli = cli_main(["fit", "--config", str(REPO / "conf" / config), "--trainer.logger", "false", "--trainer.max_steps", "1",
+                    "--trainer.enable_progress_bar", "false", "--trainer.callbacks.episodes", "1",
+                    "--trainer.callbacks.max_steps", "3", "--checkpoint.root_dir", "ck", *data])
+    assert cli.trainer.global_step == 1 and cli.trainer.precision == "bf16-mixed"
+    cameras = {k: tuple(v) for k, v in cli.model.policy.obs_spec.items() if len(v) == 3}
+    assert cameras and set(cameras.values()) == {frame}
+    rollouts = next(cb for cb in cli.trainer.callbacks if type(cb).__name__ == "RolloutCallback")
+    assert rollouts.last["completed"] == 1 and rollouts.last["errors"] == 0

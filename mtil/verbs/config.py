@@ -28,6 +28,7 @@ from lightning.pytorch.cli import LightningCLI
 
 from callbacks.checkpointing import RunCheckpoint
 from callbacks.eta import FitETA
+from callbacks.memory import PeakMemory
 from callbacks.run_metadata import MLflowSaveConfig
 from mtil.checkpoints import SAFE_CLASSES, check_compatible, load_checkpoint, resolve_ckpt_path
 from mtil.lifelong.config import LifelongConfig
@@ -97,6 +98,8 @@ class MTILCLI(LightningCLI):
         self._check_ckpt()
         if not any(isinstance(cb, FitETA) for cb in self.trainer.callbacks):
             self.trainer.callbacks.append(FitETA())  # a line with the whole fit's estimated time after 5 steps
+        if not any(isinstance(cb, PeakMemory) for cb in self.trainer.callbacks):
+            self.trainer.callbacks.append(PeakMemory())  # the fit's peak memory, workers included, in its summary
 
     def after_fit(self) -> None:
         if self.trainer.is_global_zero:

@@ -4,6 +4,7 @@
     best       val/loss 0.0123 at epoch 67: checkpoints/memory_cue/5f0c.../epoch067-step000804.ckpt
     model      models:/m-7d1e...: from mtil.models import load_policy; policy = load_policy('models:/m-7d1e...')
     rollouts   at the end (epoch 79): 96.0% success (95% CI 86.5-98.9%) over 50 episodes; best 98.0% at epoch 49
+    memory     peak 0.91 GB (this process, proportional set size; sampled every 0.5 s); this process alone: 0.93 GB ...
     open       mlflow ui --backend-store-uri sqlite:////work/mlflow.db, then http://127.0.0.1:5000/#/experiments/1/runs/5f0c...
     evaluate   python -m mtil evaluate --ckpt_path checkpoints/memory_cue/5f0c.../epoch067-step000804.ckpt --episodes 50
 """
@@ -14,6 +15,7 @@ import shlex
 from typing import Any
 
 from callbacks.checkpointing import best_epoch
+from callbacks.memory import PeakMemory
 from callbacks.rollout import RolloutCallback
 from mtil.tracking import mlflow_logger, ui_hint
 
@@ -56,6 +58,9 @@ def fit_summary(trainer: Any) -> str:
             top = max(done, key=lambda h: h["success_rate"])
             text += f"; best {top['success_rate']:.1%} at epoch {top['epoch']}"
         lines.append(text)
+    memory = next((cb for cb in trainer.callbacks if isinstance(cb, PeakMemory)), None)
+    if memory is not None and memory.summary():
+        lines.append(memory.summary())
     uri = getattr(ckpt, "best_model_uri", None)
     if uri:
         lines.append(f"model      {uri}: from mtil.models import load_policy; policy = load_policy({uri!r})")

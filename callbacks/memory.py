@@ -1,0 +1,105 @@
+"""``PeakMemory``: the most memory a fit held, this process and its data-loader workers together.
+
+    memory     peak 6.12 GB (this process and 2 child processes, proportional set size; sampled every 0.5 s);
+               this process alone: 4.80 GB resident at most
+
+Image fits are bounded by memory before they are bounded by time (a 24 GB machine, 8 trajectories of 400 frames
+at 480x640 are 2.9 GB per batch and camera, and every worker prefetches batches), so every fit measures it: a
+sampling thread adds up the proportional set size (PSS: shared pages split among the processes that share them,
+so the workers' copy-on-write pages are not counted twice) of the process tree; the main process's own peak is
+the kernel's exact ``ru_maxrss``. Children are data-loader workers and simulator subprocesses. Both go to the run as the tags ``peak_memory_gb`` and ``peak_rss_main_gb``
+and into the lines a fit ends with. ``python -m mtil fit`` adds it to every fit.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import threading
+from typing import Any
+
+import lightning as L
+import psutil
+from lightning.pytorch.callbacks import Callback
+
+from mtil.tracking import mlflow_logger
+
+GB = 1e9
+
+
+def tree_memory(proc: psutil.Process) -> tuple[int, int]:
+    """(bytes, processes): the PSS (RSS where the kernel gives no PSS) of ``proc`` and its live descendants."""
+    total, n = 0, 0
+    for p in [proc, *proc.children(recursive=True)]:
+        try:
+            info = p.memory_full_info()
+            total += getattr(info, "pss", info.rss)
+            n += 1
+        except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+            continue  # a worker that ended between listing and reading
+    return total, n
+
+
+def main_peak_rss() -> int:
+    """This process's peak resident set, in bytes (the kernel's ru_maxrss: KiB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024
+
+
+class PeakMemory(Callback):
+    """Samples the process tree's memory every ``interval_s`` from fit start to fit end (rank zero only)."""
+
+    def __init__(self, interval_s: float = 0.5) -> None:
+        self.interval_s = interval_s
+        self.peak_bytes, self.peak_processes = 0, 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._stop.clear()
+        proc = psutil.Process()
+
+        def sample() -> None:
+            while True:
+                used, n = tree_memory(proc)
+                if used > self.peak_bytes:
+                    self.peak_bytes, self.peak_processes = used, n
+                if self._stop.wait(self.interval_s):
+                    return
+
+        self._thread = threading.Thread(target=sample, name="mtil-peak-memory", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.is_global_zero:
+            self.start()
+
+    def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.finish(trainer)
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        self.finish(trainer)
+
+    def finish(self, trainer: L.Trainer) -> None:
+        if self._thread is None:
+            return
+        self.stop()
+        logger = mlflow_logger(trainer)
+        if logger is not None:
+            logger.experiment.set_tag(logger.run_id, "peak_memory_gb", f"{self.peak_bytes / GB:.2f}")
+            logger.experiment.set_tag(logger.run_id, "peak_rss_main_gb", f"{main_peak_rss() / GB:.2f}")
+
+    def summary(self) -> str | None:
+        """The fit-end line (None when nothing was sampled)."""
+        if not self.peak_bytes:
+            return None
+        children = self.peak_processes - 1
+        who = f"this process and {children} child process{'es' if children != 1 else ''}" if children else "this process"
+        return (f"memory     peak {self.peak_bytes / GB:.2f} GB ({who}, proportional set size; sampled every "
+                f"{self.interval_s:g} s); this process alone: {main_peak_rss() / GB:.2f} GB resident at most")
