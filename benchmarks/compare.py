@@ -35,7 +35,8 @@ REPO = Path(__file__).resolve().parent.parent
 MTIL_FULL = {"memory_cue": ["memory.yaml"], "memory_sequence": ["memory_sequence.yaml"],
              "act_cube_lowdim": ["act_lowdim.yaml"], "act_insertion_lowdim": ["act_insertion_lowdim.yaml"],
              "robomimic_lift": ["robomimic_lift.yaml"], "robomimic_can": ["robomimic_can.yaml"],
-             "robomimic_square": ["robomimic_square.yaml"], "act_sequential_lowdim": ["act_sequential_lowdim.yaml"]}
+             "robomimic_square": ["robomimic_square.yaml"], "act_sequential_lowdim": ["act_sequential_lowdim.yaml"],
+             "robomimic_lift_image": ["robomimic_lift_image.yaml"], "robomimic_can_image": ["robomimic_can_image.yaml"]}
 
 
 def mtil_variant(variant: str, extra: list[str] | None) -> dict[str, list[str]]:
@@ -138,7 +139,9 @@ def table(rows: list[dict]) -> str:
             sd = statistics.stdev(rates) if len(rates) > 1 else 0.0
             cells.append(f"{100 * statistics.mean(rates):.1f}% ± {100 * sd:.1f} (n={len(rates)}; CI {100 * lo:.0f}–{100 * hi:.0f}%)")
             whole = [r["train_s"] for r in got if not r.get("resumed", "--ckpt_path" in r.get("fit", []))]  # a resumed fit's time is only its last part
-            times.append(f"{statistics.mean(whole):.0f} s" if whole else "—")
+            peaks = [r["peak_memory_gb"] for r in got if r.get("peak_memory_gb")]
+            memory = f", peak {max(peaks):.1f} GB" if peaks else ""
+            times.append((f"{statistics.mean(whole):.0f} s" if whole else "—") + memory)
         out.append(f"| {m} | {METHODS[m][0]} | " + " | ".join(cells) + f" | {'; '.join(times)} |")
     return "\n".join(out)
 
@@ -190,6 +193,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     os.chdir(work)
     sys.path.insert(0, str(REPO))
+    from callbacks.memory import PeakMemory
     from mtil.checkpoints import newest_run
     from mtil.verbs.config import cli_main
     from mtil.verbs.evaluate import main as evaluate
@@ -216,6 +220,7 @@ def main() -> None:
         cli = cli_main(argv)
         train_s = time.perf_counter() - t0
         ckpt = cli.trainer.checkpoint_callback
+        meter = next((cb for cb in cli.trainer.callbacks if isinstance(cb, PeakMemory)), None)
         best = ckpt.last_model_path if task in FINAL_CHECKPOINT else ckpt.best_model_path
         eval_argv = ["--ckpt_path", best, "--episodes", str(args.episodes), "--seed", "0", "--output", f"eval/{tag}.json"]
         print(f"  python -m mtil evaluate {shlex.join(eval_argv)}", flush=True)
@@ -224,7 +229,7 @@ def main() -> None:
                "successes": sum(1 for e in summary["episodes_detail"] if e["success"] and not e["error"]),
                "completed": summary["completed"], "errors": summary["errors"], "stage_success": summary["stage_success"],
                "failures": summary.get("failures", {}),
-               "train_s": train_s, "resumed": "--ckpt_path" in argv, "checkpoint": best, "fit": ["python", "-m", "mtil", *argv],
+               "train_s": train_s, "peak_memory_gb": round(meter.peak_bytes / 1e9, 2) if meter else None, "resumed": "--ckpt_path" in argv, "checkpoint": best, "fit": ["python", "-m", "mtil", *argv],
                "evaluate": ["python", "-m", "mtil", "evaluate", *eval_argv]}
         with log.open("a") as f:
             f.write(json.dumps(row) + "\n")
