@@ -1,13 +1,13 @@
 """``PeakMemory``: the most memory a fit held, this process and its data-loader workers together.
 
-    memory     peak 6.12 GB (this process and 2 child processes, proportional set size; sampled every 0.5 s);
+    memory     peak 6.12 GB (this process and 2 child processes, anonymous + shared memory; sampled every 0.5 s);
                this process alone: 4.80 GB resident at most
 
 Image fits are bounded by memory before they are bounded by time (a 24 GB machine, 8 trajectories of 400 frames
-at 480x640 are 2.9 GB per batch and camera, and every worker prefetches batches), so every fit measures it: a
-sampling thread adds up the proportional set size (PSS: shared pages split among the processes that share them,
-so the workers' copy-on-write pages are not counted twice) of the process tree; the main process's own peak is
-the kernel's exact ``ru_maxrss``. Children are data-loader workers and simulator subprocesses. Both go to the run as the tags ``peak_memory_gb`` and ``peak_rss_main_gb``
+at 480x640 are 2.9 GB per batch and camera, and every worker prepares batches ahead), so every fit measures it:
+a sampling thread adds up the anonymous memory of the process tree and the shared memory created since the fit
+started (where the batches travel from the workers; ``tree_memory``); the main process's own peak is the
+kernel's exact ``ru_maxrss``. Children are data-loader workers and simulator subprocesses. Both go to the run as the tags ``peak_memory_gb`` and ``peak_rss_main_gb``
 and into the lines a fit ends with. ``python -m mtil fit`` adds it to every fit.
 """
 
@@ -27,16 +27,53 @@ from mtil.tracking import mlflow_logger
 GB = 1e9
 
 
-def tree_memory(proc: psutil.Process) -> tuple[int, int]:
-    """(bytes, processes): the PSS (RSS where the kernel gives no PSS) of ``proc`` and its live descendants."""
+def _pss_anon_kb(pid: int) -> int | None:
+    """Linux ``Pss_Anon`` of a process (its anonymous pages, those shared copy-on-write with a forked parent
+    split between them), None where the kernel does not give it."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss_Anon:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def shmem_bytes() -> int | None:
+    """The system's shared memory in use (Linux ``Shmem`` of /proc/meminfo), None elsewhere."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("Shmem:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def tree_memory(proc: psutil.Process, shmem_base: int | None = None) -> tuple[int, int]:
+    """(bytes, processes) that ``proc`` and its live descendants hold.
+
+    On Linux: their anonymous memory (``Pss_Anon``: a page a forked worker still shares with the main process
+    counts once, split between them) plus the shared memory created since ``shmem_base`` (the system's
+    ``Shmem``) — data-loader batches live in shared memory, and a batch a worker has queued but the main process
+    has not yet received is mapped by no process, so no per-process figure sees it; another program's shared
+    memory created meanwhile would count too. Elsewhere: the processes' PSS or RSS."""
     total, n = 0, 0
     for p in [proc, *proc.children(recursive=True)]:
+        anon = _pss_anon_kb(p.pid)
         try:
-            info = p.memory_full_info()
-            total += getattr(info, "pss", info.rss)
+            if anon is None:
+                info = p.memory_full_info()
+                anon = getattr(info, "pss", info.rss) // 1024
+            total += anon * 1024
             n += 1
         except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
             continue  # a worker that ended between listing and reading
+    shm = shmem_bytes()
+    if shm is not None and shmem_base is not None:
+        total += max(shm - shmem_base, 0)
     return total, n
 
 
@@ -58,10 +95,11 @@ class PeakMemory(Callback):
     def start(self) -> None:
         self._stop.clear()
         proc = psutil.Process()
+        base = shmem_bytes()
 
         def sample() -> None:
             while True:
-                used, n = tree_memory(proc)
+                used, n = tree_memory(proc, base)
                 if used > self.peak_bytes:
                     self.peak_bytes, self.peak_processes = used, n
                 if self._stop.wait(self.interval_s):
@@ -101,5 +139,5 @@ class PeakMemory(Callback):
             return None
         children = self.peak_processes - 1
         who = f"this process and {children} child process{'es' if children != 1 else ''}" if children else "this process"
-        return (f"memory     peak {self.peak_bytes / GB:.2f} GB ({who}, proportional set size; sampled every "
+        return (f"memory     peak {self.peak_bytes / GB:.2f} GB ({who}, anonymous + shared memory; sampled every "
                 f"{self.interval_s:g} s); this process alone: {main_peak_rss() / GB:.2f} GB resident at most")

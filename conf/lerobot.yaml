@@ -50,7 +50,7 @@ model:
     image_backbone: resnet18
     pretrained: true
     image_features: 512
-    frame_chunk: 400
+    frame_chunk: 16  # frames per ResNet-18 pass: at 480x640 a frame holds ~0.15 GB of activations in training (RESULTS §12)
     checkpointing: true
   lr: 1.0e-4
   warmup_steps: 500

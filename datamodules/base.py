@@ -25,6 +25,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from mtil.batch import (ACTION, ACTION_VALID, INDEX, OBS, STEP, TRAJECTORY, WindowSpec, collate_windows,
@@ -133,14 +134,55 @@ def check_dataset(dataset: Dataset | None, split: str = "validation") -> None:
             checked_arrays(dataset, i, split)
 
 
+def resize_frames(frames: np.ndarray, size: Sequence[int] | None) -> torch.Tensor:
+    """Stored (T, H, W, 3) uint8 frames -> (T, 3, h, w) uint8 (a view when not resized), resized (bilinear,
+    antialiased) when ``size`` differs from (H, W)."""
+    img = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+    if size is not None and tuple(img.shape[-2:]) != tuple(size):
+        img = F.interpolate(img.float(), size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
+        img = img.round().clamp(0, 255).to(torch.uint8)
+    return img
+
+
+class PaddedBatches(Dataset):
+    """A trajectory dataset whose batches are padded as their trajectories are read (``__getitems__``, which
+    torch's fetcher calls with a batch's indices): each trajectory is copied into the batch and released before
+    the next is read, so a worker holds one batch and one trajectory, not a batch's trajectories and their padded
+    copy (for 8 image trajectories of 400 frames at 480x640: 3.3 GB instead of 5.9 GB per worker)."""
+
+    def __init__(self, dataset: Dataset, lengths: Sequence[int]) -> None:
+        self.dataset, self.lengths_ = dataset, [int(n) for n in lengths]
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> Any:
+        return self.dataset[i]
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
+        return pad_trajectories((self.dataset[i] for i in indices), [self.lengths_[i] for i in indices])
+
+
+def batch_as_is(batch: dict[str, Any]) -> dict[str, Any]:
+    """The collate of ``PaddedBatches``: the batch is already padded."""
+    return batch
+
+
 def trajectory_loader(dataset: Dataset, batch_size: int, shuffle: bool, seed: int, num_workers: int,
-                      bucket: bool = True) -> DataLoader:
+                      bucket: bool = True, prefetch: int | None = None) -> DataLoader:
     """Whole-trajectory batches in the common padded layout, shuffled reproducibly per epoch, length-bucketed
-    when ``bucket`` and the dataset can tell its lengths (``dataset.lengths()``)."""
-    lengths = dataset.lengths() if bucket and hasattr(dataset, "lengths") else None
-    sampler = TrajectoryBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=seed, lengths=lengths)
-    return DataLoader(dataset, batch_sampler=sampler, collate_fn=pad_trajectories, num_workers=num_workers,
-                      persistent_workers=num_workers > 0)
+    when ``bucket`` and the dataset can tell its lengths (``dataset.lengths()``; then batches are also padded
+    as they are read: ``PaddedBatches``). ``prefetch``: batches each worker prepares ahead (torch's
+    ``prefetch_factor``; None: torch's default, 2)."""
+    lengths = dataset.lengths() if hasattr(dataset, "lengths") else None
+    sampler = TrajectoryBatchSampler(len(dataset), batch_size, shuffle=shuffle, seed=seed, lengths=lengths if bucket else None)
+    ahead = {"prefetch_factor": prefetch} if num_workers > 0 and prefetch else {}
+    if lengths is not None:
+        dataset, collate = PaddedBatches(dataset, lengths), batch_as_is
+    else:
+        collate = pad_trajectories
+    return DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=num_workers,
+                      persistent_workers=num_workers > 0, **ahead)
 
 
 class WindowDataset(Dataset):
@@ -355,7 +397,12 @@ class TrajectoryDataModule(L.LightningDataModule):
         assert dataset is not None, "setup() first"
         if self.window_spec is not None:
             return window_loader(WindowDataset(dataset, self.window_spec), shuffle, self.split_seed, self.num_workers)
-        return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers, self.bucket)
+        # a batch of whole image trajectories can take GBs (8 x 400 frames at 480x640: 2.9 GB): then each worker
+        # prepares one batch ahead instead of torch's two (benchmarks/RESULTS.md §12, image memory)
+        frames = any(len(shape) == 3 for shape in self.obs_spec.values()) and not getattr(dataset, "feature_dirs", None)
+        prefetch = 1 if frames else None
+        return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers, self.bucket,
+                                 prefetch=prefetch)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True)

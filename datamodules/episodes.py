@@ -16,18 +16,17 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from mtil.batch import ACTION, INDEX, OBS
-from datamodules.base import TrajectoryDataModule, is_camera
+from datamodules.base import TrajectoryDataModule, is_camera, resize_frames
 
 EPISODE_RE = re.compile(r"^episode_(\d+)\.hdf5$")
 
@@ -119,10 +118,15 @@ def episode_keys(path: str | Path) -> tuple[dict[str, tuple[int, ...]], dict[str
         return lowdim, images, int(action.shape[-1])
 
 
+FRAME_BLOCK = 64  # frames read and mapped at a time by ``read_episode(frames_map=...)``
+
+
 def read_episode(path: str | Path, lowdim_keys: Sequence[str], cameras: Sequence[str] = (), action_dim: int | None = None,
-                 steps: np.ndarray | None = None) -> dict[str, Any]:
+                 steps: np.ndarray | None = None, frames_map: Callable[[np.ndarray], torch.Tensor] | None = None) -> dict[str, Any]:
     """Read the chosen keys of one episode: {"action": (T, A), "lowdim": {key: (T, D)}, "images": {cam: (T, H, W, 3)}};
-    with ``steps``, the frames of those steps only (n, H, W, 3), read alone (one HDF5 chunk per frame)."""
+    with ``steps``, the frames of those steps only (n, H, W, 3), read alone (one HDF5 chunk per frame).
+    ``frames_map`` (e.g. a resize): applied to blocks of ``FRAME_BLOCK`` frames as they are read, the results
+    concatenated, so a camera's stored frames are never all in memory at once."""
     path = Path(path)
     if steps is not None:
         uniq, inverse = np.unique(steps, return_inverse=True)
@@ -133,7 +137,13 @@ def read_episode(path: str | Path, lowdim_keys: Sequence[str], cameras: Sequence
             images = {}
             for c in cameras:
                 frames = _dataset(f, path, f"observations/images/{c}")
-                images[c] = np.asarray(frames[()]) if steps is None else np.asarray(frames[uniq])[inverse]
+                if frames_map is not None and steps is None:
+                    blocks = [frames_map(np.asarray(frames[i : i + FRAME_BLOCK])) for i in range(0, len(frames), FRAME_BLOCK)]
+                    images[c] = torch.cat(blocks) if blocks else frames_map(np.asarray(frames[:0]))
+                elif frames_map is not None:
+                    images[c] = frames_map(np.asarray(frames[uniq]))[torch.from_numpy(inverse)]
+                else:
+                    images[c] = np.asarray(frames[()]) if steps is None else np.asarray(frames[uniq])[inverse]
         except OSError as e:
             raise OSError(f"{path}: read failed ({e}); the file may be truncated or corrupt") from e
     if action.ndim != 2 or (action_dim is not None and action.shape[1] != action_dim):
@@ -172,24 +182,29 @@ class EpisodeDataset(Dataset):
 
     def frames(self, i: int, cam: str) -> torch.Tensor:
         """(T, 3, H, W) uint8 frames of one camera of episode i, resized as configured."""
-        return self._frames(read_episode(self.files[i], [], [cam], self.action_dim)["images"][cam])
+        return self._read(i, [], [cam])["images"][cam]
 
     def _frames(self, frames: np.ndarray) -> torch.Tensor:
-        img = torch.from_numpy(frames).permute(0, 3, 1, 2)  # (T, 3, H, W)
-        if self.image_size is not None and tuple(img.shape[-2:]) != self.image_size:
-            img = F.interpolate(img.float(), size=self.image_size, mode="bilinear", antialias=True, align_corners=False)
-            img = img.round().clamp(0, 255).to(torch.uint8)
-        return img
+        return resize_frames(frames, self.image_size)
+
+    def _read(self, i: int, lowdim_keys: list[str], cameras: list[str], steps: np.ndarray | None = None) -> dict[str, Any]:
+        """``read_episode`` with the frames as (n, 3, H, W) uint8 tensors; resized frames are resized block by block
+        as they are read (in float, a whole 480x640 episode would take 1.5 GB before it is resized)."""
+        resize = self.image_size is not None
+        ep = read_episode(self.files[i], lowdim_keys, cameras, self.action_dim, steps=steps,
+                          frames_map=self._frames if resize else None)
+        if not resize:
+            ep["images"] = {c: self._frames(v) for c, v in ep["images"].items()}
+        return ep
 
     def read_steps(self, i: int, steps: np.ndarray) -> dict[str, Any]:
         """Item i with its observations at ``steps`` only (a window): only those frames are read from the file."""
         live = [c for c in self.cameras if c not in self.feature_dirs]
-        ep = read_episode(self.files[i], self.lowdim_keys, live, self.action_dim, steps=steps)
+        ep = self._read(i, self.lowdim_keys, live, steps=steps)
         obs: dict[str, torch.Tensor] = {k: torch.from_numpy(v[steps]) for k, v in ep["lowdim"].items()}
         for cam, d in self.feature_dirs.items():
             obs[cam] = torch.from_numpy(np.load(d / f"{self.files[i].stem}.npy", mmap_mode="r")[steps].astype(np.float32))
-        for cam, frames in ep["images"].items():
-            obs[cam] = self._frames(frames)
+        obs.update(ep["images"])
         return {OBS: obs, ACTION: torch.from_numpy(ep["action"]), INDEX: i}
 
     def describe(self, i: int) -> str:
@@ -198,12 +213,11 @@ class EpisodeDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         live = [c for c in self.cameras if c not in self.feature_dirs]
-        ep = read_episode(self.files[i], self.lowdim_keys, live, self.action_dim)
+        ep = self._read(i, self.lowdim_keys, live)
         obs: dict[str, torch.Tensor] = {k: torch.from_numpy(v) for k, v in ep["lowdim"].items()}
         for cam, d in self.feature_dirs.items():
             obs[cam] = torch.from_numpy(np.load(d / f"{self.files[i].stem}.npy").astype(np.float32))  # (T, F)
-        for cam, frames in ep["images"].items():
-            obs[cam] = self._frames(frames)
+        obs.update(ep["images"])
         return {OBS: obs, ACTION: torch.from_numpy(ep["action"]), INDEX: i}
 
 

@@ -39,11 +39,10 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from datamodules.base import TrajectoryDataModule, instantiate, is_camera, stats_from_arrays
+from datamodules.base import TrajectoryDataModule, instantiate, is_camera, resize_frames, stats_from_arrays
 from datamodules.multitask import TASK_KEY, WithTaskCode
 from mtil.batch import ACTION, INDEX, OBS
 
@@ -308,15 +307,6 @@ def decode_episode(path: Path, start: float, times: np.ndarray, fps: float, wher
     return np.stack([got[i] for i in pick])
 
 
-def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> torch.Tensor:
-    """(T, H, W, 3) uint8 -> (T, 3, h, w) uint8, resized (bilinear, antialiased) when ``size`` differs."""
-    img = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
-    if size is not None and tuple(img.shape[-2:]) != tuple(size):
-        img = F.interpolate(img.float(), size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
-        img = img.round().clamp(0, 255).to(torch.uint8)
-    return img.contiguous()
-
-
 # -------------------------------------------------------------------------------------------------- dataset
 class LeRobotEpisodes(Dataset):
     """Item i: {OBS: {name: (T, D) float32, camera: (T, 3, H, W) uint8[, task: (T, K)]}, ACTION: (T, A), INDEX: i}
@@ -405,7 +395,7 @@ class LeRobotEpisodes(Dataset):
                 np.arange(e["length"]) / self.folder.fps
             rel, start, _ = e["videos"][key]
             raw = decode_episode(self.folder.root / rel, start, times[pick], self.folder.fps, f"episode {e['index']}, {key}")
-        img = resize_frames(raw, self.image_size)
+        img = resize_frames(raw, self.image_size).contiguous()
         if cached is not None:  # the whole episode was decoded: keep it, then serve the steps asked for
             cached.parent.mkdir(parents=True, exist_ok=True)
             tmp = cached.with_name(f".{cached.stem}.tmp{os.getpid()}.npy")

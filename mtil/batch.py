@@ -11,7 +11,7 @@ Padded steps hold zeros; the models are causal, so they never influence valid st
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,29 +30,61 @@ def _as_tensor(x: Any) -> Tensor:
     return x if isinstance(x, Tensor) else torch.from_numpy(np.ascontiguousarray(x))
 
 
-def pad_trajectories(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Collate trajectories ``{OBS: {key: (T, ...)}, ACTION: (T, A), INDEX: int}`` into one padded batch."""
-    if not items:
+def _padded_like(ref: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """An uninitialised tensor for a padded batch; in a data-loader worker it is allocated in shared memory, as
+    torch's default collate does, so handing the batch to the main process copies nothing (for a batch of image
+    trajectories that copy would double the worker's memory: 2.9 GB for 8 x 400 frames at 480x640)."""
+    if torch.utils.data.get_worker_info() is None or ref.device.type != "cpu":
+        return ref.new_empty(shape)
+    n = int(np.prod(shape)) if shape else 1
+    storage = torch.UntypedStorage._new_shared(n * ref.element_size())
+    return ref.new_empty(0).set_(storage, 0, shape, torch.empty(shape, device="meta").stride())
+
+
+def pad_trajectories(items: Iterable[Mapping[str, Any]], lengths: Sequence[int] | None = None) -> dict[str, Any]:
+    """Collate trajectories ``{OBS: {key: (T, ...)}, ACTION: (T, A), INDEX: int}`` into one padded batch.
+
+    With ``lengths`` (each item's T, known beforehand, e.g. from file metadata) ``items`` may be a generator: the
+    batch is allocated from the first item and every item is copied in and released before the next is read,
+    so a worker never holds the batch's trajectories and their padded copy at once."""
+    if lengths is None:
+        items = list(items)
+        lengths = [len(it[ACTION]) for it in items]
+    lens = torch.tensor(list(lengths), dtype=torch.long)
+    if not len(lens):
         raise ValueError("pad_trajectories: empty batch")
-    lengths = torch.tensor([len(it[ACTION]) for it in items], dtype=torch.long)
-    if (lengths < 1).any():
-        raise ValueError(f"pad_trajectories: empty trajectory in batch (lengths {lengths.tolist()})")
-    seqlen = int(lengths.max())
-
-    def pad(arrays: Sequence[Any]) -> Tensor:
-        ts = [_as_tensor(a) for a in arrays]
-        out = ts[0].new_zeros((len(ts), seqlen, *ts[0].shape[1:]))
-        for i, t in enumerate(ts):
-            out[i, : len(t)] = t
-        return out
-
-    keys = list(items[0][OBS])
+    if (lens < 1).any():
+        raise ValueError(f"pad_trajectories: empty trajectory in batch (lengths {lens.tolist()})")
+    seqlen, n = int(lens.max()), len(lens)
+    out: dict[str, Tensor] = {}
+    index = torch.full((n,), -1, dtype=torch.long)
+    keys: list[str] = []
+    i = -1
+    for i, item in enumerate(items):
+        if i >= n:
+            raise ValueError(f"pad_trajectories: more items than the {n} lengths given")
+        arrays = {**{f"{OBS}/{k}": item[OBS][k] for k in item[OBS]}, ACTION: item[ACTION]}
+        if not out:
+            keys = list(item[OBS])
+            for k, a in arrays.items():
+                t = _as_tensor(a)
+                out[k] = _padded_like(t, (n, seqlen, *t.shape[1:]))
+        for k, a in arrays.items():
+            t = _as_tensor(a)
+            if len(t) != lens[i]:
+                raise ValueError(f"pad_trajectories: item {i} ({k}) has {len(t)} steps, its length says {int(lens[i])}")
+            out[k][i, : len(t)] = t
+            out[k][i, len(t):] = 0
+        index[i] = int(item.get(INDEX, -1))
+        del item, arrays
+    if i + 1 != n:
+        raise ValueError(f"pad_trajectories: {i + 1} items for {n} lengths")
     return {
-        OBS: {k: pad([it[OBS][k] for it in items]) for k in keys},
-        ACTION: pad([it[ACTION] for it in items]).float(),
-        MASK: torch.arange(seqlen)[None] < lengths[:, None],
-        LENGTH: lengths,
-        INDEX: torch.tensor([int(it.get(INDEX, -1)) for it in items], dtype=torch.long),
+        OBS: {k: out[f"{OBS}/{k}"] for k in keys},
+        ACTION: out[ACTION].float(),
+        MASK: torch.arange(seqlen)[None] < lens[:, None],
+        LENGTH: lens,
+        INDEX: index,
     }
 
 

@@ -1,4 +1,5 @@
-"""``PeakMemory`` measures what the process tree holds: a child's allocation counts, shared pages are not doubled."""
+"""``PeakMemory`` measures what the process tree holds: a child's allocation counts, and so does shared memory
+(where data-loader batches travel), once."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import sys
 import time
 
 import psutil
+import pytest
 
 from callbacks.memory import PeakMemory, main_peak_rss, tree_memory
 
@@ -26,9 +28,53 @@ def test_a_childs_allocation_is_in_the_peak_and_released_memory_is_not_current()
     assert meter.peak_bytes - base > 0.35e9, (meter.peak_bytes, base)
     after, n = tree_memory(psutil.Process())
     assert n == 1 and after - base < 0.2e9  # the child is gone: the tree holds what it held before
-    assert "this process and 1 child process, proportional set size" in meter.summary()
+    assert "this process and 1 child process, anonymous + shared memory" in meter.summary()
 
 
 def test_the_main_peak_is_the_kernels_and_never_below_what_is_resident_now():
     assert main_peak_rss() >= psutil.Process().memory_info().rss * 0.99
     assert PeakMemory().summary() is None  # nothing sampled, nothing said
+
+
+LINUX_ONLY = pytest.mark.skipif(sys.platform != "linux", reason="Pss_Anon and Shmem are Linux's /proc figures")
+
+
+@LINUX_ONLY
+def test_shared_memory_counts_once():
+    """A batch in shared memory (as a worker hands it over) counts once, whether or not a process maps it."""
+    import torch
+
+    from callbacks.memory import shmem_bytes
+
+    meter = PeakMemory(interval_s=0.05)
+    base, _ = tree_memory(psutil.Process(), shmem_bytes())
+    meter.start()
+    storage = torch.UntypedStorage._new_shared(75_000_000)  # 75 MB, as a worker allocates a padded batch
+    batch = torch.empty(0, dtype=torch.uint8).set_(storage).fill_(1)
+    time.sleep(0.4)
+    meter.stop()
+    grown = meter.peak_bytes - base
+    assert 0.06e9 < grown < 0.12e9, grown  # once: as shared memory, not again as the process's own
+    del batch, storage
+
+
+def _sleep(seconds: float) -> None:
+    time.sleep(seconds)
+
+
+@LINUX_ONLY
+def test_pages_a_forked_worker_shares_with_its_parent_count_once():
+    """A forked data-loader worker shares the parent's pages copy-on-write: they count once, not per process."""
+    import multiprocessing as mp
+
+    import numpy as np
+
+    held = np.ones(25_000_000)  # 200 MB in this process before the fork
+    alone, _ = tree_memory(psutil.Process())
+    child = mp.get_context("fork").Process(target=_sleep, args=(1.5,))
+    child.start()
+    time.sleep(0.5)
+    both, n = tree_memory(psutil.Process())
+    child.join()
+    assert n == 2 and both - alone < 0.1e9, (alone, both)
+    del held

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mtil.batch import MASK, OBS, pad_trajectories
+from mtil.batch import ACTION, MASK, OBS, pad_trajectories
 from mtil.module import MTILModule
 from mtil.nn.encoders import EncoderConfig, ImageEncoder
 
@@ -75,5 +75,65 @@ def test_padding_costs_no_encoder_compute():
     enc.backbone.register_forward_hook(lambda m, args, out: seen.append(args[0].shape[0]))
     batch = batch_with_padding()
     out = enc(batch[OBS]["cam"], mask=batch[MASK])
-    assert seen == [int(batch[MASK].sum())] and out.shape == (3, 7, 4)
+    lengths = batch[MASK].sum(1).tolist()
+    assert seen == [n for n in lengths if n] and out.shape == (3, 7, 4)  # one pass per trajectory's real steps
     assert bool((out[~batch[MASK]] == 0).all())
+    # chunks never exceed frame_chunk, and a mask with holes (not the batch layout) encodes the same real frames
+    enc.cfg.frame_chunk = 2
+    seen.clear()
+    assert torch.allclose(enc(batch[OBS]["cam"], mask=batch[MASK]), out, atol=1e-6) and max(seen) <= 2
+    holes = batch[MASK].clone()
+    holes[0, 0] = False
+    gathered = enc(batch[OBS]["cam"], mask=holes)
+    assert torch.allclose(gathered[holes], out[holes], atol=1e-6) and bool((gathered[0, 0] == 0).all())
+
+
+def _collate_in_worker(items):
+    from torch.utils.data import get_worker_info
+
+    batch = pad_trajectories(items)
+    batch["allocated_shared"] = torch.tensor([get_worker_info() is not None and batch[OBS]["cam"].is_shared()])
+    return batch
+
+
+class _Trajectories(torch.utils.data.Dataset):
+    def __len__(self):
+        return 3
+
+    def __getitem__(self, i):
+        n = 2 + i
+        return {OBS: {"cam": torch.full((n, 3, 4, 4), i + 1, dtype=torch.uint8), "q": torch.full((n, 2), float(i))},
+                ACTION: torch.ones(n, 1), "index": i}
+
+
+def test_a_worker_pads_straight_into_shared_memory_and_the_batch_is_the_same():
+    """In a data-loader worker the padded batch is allocated in shared memory (handing it over copies nothing);
+    its values, padding zeros included, equal the main process's collate."""
+    from torch.utils.data import DataLoader
+
+    here = pad_trajectories([_Trajectories()[i] for i in range(3)])
+    there = next(iter(DataLoader(_Trajectories(), batch_size=3, collate_fn=_collate_in_worker, num_workers=1)))
+    assert bool(there.pop("allocated_shared")) and not here[OBS]["cam"].is_shared()
+    for key in ("cam", "q"):
+        assert torch.equal(here[OBS][key], there[OBS][key])
+    assert int(here[OBS]["cam"][0, 2:].sum()) == 0 and torch.equal(here[MASK], there[MASK])
+
+
+def test_resized_episodes_are_read_block_by_block_with_the_same_frames(tmp_path):
+    """A resized camera is read and resized FRAME_BLOCK frames at a time (a 480x640 episode never sits in
+    memory as floats); the frames equal resizing the whole episode at once, for whole episodes and windows."""
+    import numpy as np
+
+    from datamodules.base import resize_frames
+    from datamodules.episodes import FRAME_BLOCK, EpisodeDataset, write_episode
+
+    n = 2 * FRAME_BLOCK + 7
+    frames = np.random.default_rng(0).integers(0, 256, (n, 30, 40, 3), dtype=np.uint8)
+    path = write_episode(tmp_path / "episode_0.hdf5", np.zeros((n, 2)), {"q": np.zeros((n, 3))}, {"top": frames}, compression="gzip")
+    whole = resize_frames(frames, (15, 20))
+    ds = EpisodeDataset([path], ["q"], ["top"], 2, image_size=(15, 20))
+    assert torch.equal(ds[0][OBS]["top"], whole) and ds[0][OBS]["top"].shape == (n, 3, 15, 20)
+    steps = np.array([3, 3, 70, n - 1])
+    assert torch.equal(ds.read_steps(0, steps)[OBS]["top"], whole[torch.from_numpy(steps)])
+    same = EpisodeDataset([path], ["q"], ["top"], 2)  # not resized: the stored frames, channels first
+    assert torch.equal(same[0][OBS]["top"], torch.from_numpy(frames).permute(0, 3, 1, 2))

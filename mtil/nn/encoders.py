@@ -272,23 +272,37 @@ class ImageEncoder(nn.Module):
         if cached:
             return self.proj(images.float())
         if mask is not None:
-            feats = self(images[mask])  # in the dtype autocast gives it (bf16 under bf16-mixed)
-            out = feats.new_zeros(*mask.shape, feats.size(-1))
+            lengths = mask.sum(-1) if mask.ndim == 2 else None
+            if lengths is not None and bool((mask == (torch.arange(mask.size(1), device=mask.device) < lengths[:, None])).all()):
+                # padding at the end (the batch layout): each trajectory's real steps are a view, so the frames
+                # are never gathered into a copy (at 480x640 that copy would be 0.92 MB per frame)
+                views = [images[b, :n] for b, n in enumerate(lengths.tolist()) if n]
+                feats = self._encode(views)
+            else:
+                feats = self(images[mask])
+            out = feats.new_zeros(*mask.shape, feats.size(-1))  # in the dtype autocast gives it (bf16 under bf16-mixed)
             out[mask] = feats
             return out
         lead = images.shape[:-3]
-        frames = self._crop(images.reshape(-1, *images.shape[-3:]), random=self.training)  # (N, 3, H, W)
+        return self._encode([images.reshape(-1, *images.shape[-3:])]).view(*lead, -1)
+
+    def _encode(self, groups: list[Tensor]) -> Tensor:
+        """(sum of N_i, out_features) for frame groups (N_i, 3, H, W), in chunks of at most ``frame_chunk``
+        frames; a chunk is cut from one group (a view: frames are never concatenated)."""
         outs = []
-        for chunk in frames.split(self.cfg.frame_chunk):
-            if self.cfg.frozen:
-                with torch.no_grad():
+        for frames in groups:
+            for chunk in frames.split(self.cfg.frame_chunk):
+                chunk = self._crop(chunk, random=self.training)
+                if self.cfg.frozen:
+                    with torch.no_grad():
+                        outs.append(self._features(chunk))
+                elif self.cfg.checkpointing and torch.is_grad_enabled():
+                    outs.append(checkpoint(self._features, chunk, use_reentrant=False))
+                else:
                     outs.append(self._features(chunk))
-            elif self.cfg.checkpointing and torch.is_grad_enabled():
-                outs.append(checkpoint(self._features, chunk, use_reentrant=False))
-            else:
-                outs.append(self._features(chunk))
-        feats = torch.cat(outs) if outs else frames.new_zeros(0, self.proj.in_features, dtype=torch.float32)
-        return self.proj(feats).view(*lead, -1)
+        ref = groups[0] if groups else None
+        feats = torch.cat(outs) if outs else torch.zeros(0, self.proj.in_features, device=ref.device if ref is not None else None)
+        return self.proj(feats)
 
 
 class ObservationEncoder(nn.Module):
