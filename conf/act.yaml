@@ -1,6 +1,7 @@
 # MTIL (full history) on ACT's sim_transfer_cube: bimanual ALOHA in MuJoCo, images (top camera) + qpos,
 # the paper's setup. Generates 50 scripted demonstrations on first use (about 10 s each at 480x640 on a CPU).
-# Training on images is GPU work: see benchmarks/RESULTS.md for the cost.
+# Training on images is GPU work: see benchmarks/RESULTS.md for the cost. Peak memory with these settings (batch
+# 8 x 400 frames, 2 workers, 16 frames per ResNet-18 pass): 13.3 GB expected on a CPU (RESULTS §12).
 # python -m mtil fit --config conf/act.yaml
 seed_everything: 0
 trainer:
