@@ -1,0 +1,17 @@
+# conf/act_cpu.yaml on sim_insertion (peg into socket, both arms): the top camera at 96x128 with the cheap render
+# settings, the small CNN with spatial softmax, crops to 88x120, bf16 autocast. Not yet trained to a result
+# (issue vision-cpu); the low-dim twin (conf/act_insertion_lowdim.yaml) needed batch 4 and 400 epochs.
+# python -m mtil fit --config conf/act_insertion_cpu.yaml
+base: act_cpu.yaml
+trainer:
+  logger:
+    class_path: mtil.tracking.MTILMLFlowLogger
+    init_args:
+      experiment_name: act_sim_insertion_cpu
+checkpoint:
+  root_dir: checkpoints/act_sim_insertion_cpu
+data:
+  class_path: datamodules.act.ACTDataModule
+  init_args:
+    data_dir: data/act/sim_insertion_96x128
+    task: sim_insertion
