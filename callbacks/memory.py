@@ -1,5 +1,9 @@
-"""``PeakMemory``: the most memory a fit held, this process and its data-loader workers together.
+"""``PeakMemory``: the most memory a fit held, this process and its data-loader workers together; and, before
+the first batch of a fit with cameras, what its batches' frames will take.
 
+    memory     a batch of 8 trajectories x 400 steps holds 2.95 GB of frames; with 2 workers (1 batch ahead each)
+               up to 3 batches, 8.85 GB, at once (available now: 21.3 GB)
+    ...
     memory     peak 6.12 GB (this process and 2 child processes, anonymous + shared memory; sampled every 0.5 s);
                this process alone: 4.80 GB resident at most
 
@@ -13,6 +17,7 @@ and into the lines a fit ends with. ``python -m mtil fit`` adds it to every fit.
 
 from __future__ import annotations
 
+import math
 import resource
 import sys
 import threading
@@ -83,6 +88,36 @@ def main_peak_rss() -> int:
     return peak if sys.platform == "darwin" else peak * 1024
 
 
+def frames_in_flight_note(datamodule: Any) -> str | None:
+    """Before the first batch: what the frames of whole-trajectory batches will take, with the loader's workers
+    and the batches they prepare ahead, against the memory available now (None without cameras, for window
+    batches, or for a data module that cannot tell its trajectories' lengths)."""
+    spec = getattr(datamodule, "obs_spec", None)
+    train = getattr(datamodule, "train_set", None)
+    if not spec or getattr(datamodule, "window_spec", None) is not None or not callable(getattr(train, "lengths", None)):
+        return None
+    cached = getattr(train, "feature_dirs", None) or {}
+    cams = {k: s for k, s in spec.items() if len(s) == 3 and k not in cached}
+    lengths = train.lengths()
+    if not cams or not lengths:
+        return None
+    b, t = min(int(datamodule.batch_size), len(lengths)), max(lengths)
+    per_batch = b * t * sum(math.prod(s) for s in cams.values())  # uint8 frames
+    workers = int(getattr(datamodule, "num_workers", 0))
+    ahead = (datamodule.batches_ahead(train) or 2) if workers and hasattr(datamodule, "batches_ahead") else 0
+    batches = 1 + workers * ahead
+    available = psutil.virtual_memory().available
+    loaders = (f"with {workers} worker{'s' if workers != 1 else ''} ({ahead} batch{'es' if ahead != 1 else ''} ahead "
+               f"each) up to {batches} batches, {batches * per_batch / GB:.2f} GB, at once" if workers
+               else "read in this process (no workers), one at a time")
+    text = (f"memory     a batch of {b} trajectories x {t} steps holds {per_batch / GB:.2f} GB of frames; {loaders} "
+            f"(available now: {available / GB:.1f} GB)")
+    if batches * per_batch > 0.6 * available:
+        text += ("\n           that is most of what is available, before the encoder's activations: lower "
+                 "data.init_args.batch_size or num_workers, or resize (image_size)")
+    return text
+
+
 class PeakMemory(Callback):
     """Samples the process tree's memory every ``interval_s`` from fit start to fit end (rank zero only)."""
 
@@ -116,6 +151,12 @@ class PeakMemory(Callback):
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.is_global_zero:
+            try:
+                note = frames_in_flight_note(getattr(trainer, "datamodule", None))
+            except Exception:  # noqa: BLE001 - an estimate must never stop a fit
+                note = None
+            if note:
+                print(note, flush=True)
             self.start()
 
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:

@@ -397,12 +397,14 @@ class TrajectoryDataModule(L.LightningDataModule):
         assert dataset is not None, "setup() first"
         if self.window_spec is not None:
             return window_loader(WindowDataset(dataset, self.window_spec), shuffle, self.split_seed, self.num_workers)
-        # a batch of whole image trajectories can take GBs (8 x 400 frames at 480x640: 2.9 GB): then each worker
-        # prepares one batch ahead instead of torch's two (benchmarks/RESULTS.md §12, image memory)
-        frames = any(len(shape) == 3 for shape in self.obs_spec.values()) and not getattr(dataset, "feature_dirs", None)
-        prefetch = 1 if frames else None
         return trajectory_loader(dataset, self.batch_size, shuffle, self.split_seed, self.num_workers, self.bucket,
-                                 prefetch=prefetch)
+                                 prefetch=self.batches_ahead(dataset))
+
+    def batches_ahead(self, dataset: Dataset | None) -> int | None:
+        """Batches each worker prepares ahead for ``dataset``'s trajectory loader: 1 when they carry camera frames
+        (a batch of whole image trajectories can take GBs), else None (torch's default, 2)."""
+        frames = any(len(shape) == 3 for shape in self.obs_spec.values()) and not getattr(dataset, "feature_dirs", None)
+        return 1 if frames else None
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, shuffle=True)

@@ -78,3 +78,30 @@ def test_pages_a_forked_worker_shares_with_its_parent_count_once():
     child.join()
     assert n == 2 and both - alone < 0.1e9, (alone, both)
     del held
+
+
+def test_the_frames_in_flight_are_said_before_the_first_batch_and_too_much_is_flagged():
+    from callbacks.memory import frames_in_flight_note
+
+    class Train:
+        feature_dirs: dict = {}
+
+        @staticmethod
+        def lengths():
+            return [400, 380, 400, 120]
+
+    class Data:
+        obs_spec = {"top": [3, 480, 640], "qpos": [14]}
+        train_set, batch_size, num_workers, window_spec = Train(), 8, 2, None
+
+        def batches_ahead(self, dataset):
+            return 1
+
+    note = frames_in_flight_note(Data())
+    per_batch = 4 * 400 * 3 * 480 * 640  # 4 trajectories (all there are), padded to 400 steps
+    assert f"a batch of 4 trajectories x 400 steps holds {per_batch / 1e9:.2f} GB of frames" in note
+    assert f"with 2 workers (1 batch ahead each) up to 3 batches, {3 * per_batch / 1e9:.2f} GB, at once" in note
+    Data.obs_spec = {"top": [3, 4800, 6400]}  # 100x the pixels: more than any machine here has
+    assert "that is most of what is available" in frames_in_flight_note(Data())
+    Data.window_spec = object()  # window batches (ACT, Diffusion Policy): a few frames per sample, nothing said
+    assert frames_in_flight_note(Data()) is None

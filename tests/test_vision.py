@@ -3,6 +3,8 @@ train on a padded image batch; robomimic's crop augmentation is random in traini
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
@@ -124,7 +126,7 @@ def test_a_padded_image_batch_trains_under_bf16_autocast():
     ("robomimic_lift_image.yaml", ["--data.init_args.path", "data/lift_image.hdf5",
                                    "--data.init_args.generate_episodes", "2"], (3, 84, 84)),
 ])
-def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, config, data, frame):
+def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, config, data, frame, capsys):
     """The image configs sized for a CPU (bf16 autocast, crops, spatial softmax): frames are generated at the
     training resolution, a step trains, and a rollout runs through the same encoder (the policy refuses frames
     of another shape)."""
@@ -139,3 +141,6 @@ def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, confi
     assert cameras and set(cameras.values()) == {frame}
     rollouts = next(cb for cb in cli.trainer.callbacks if type(cb).__name__ == "RolloutCallback")
     assert rollouts.last["completed"] == 1 and rollouts.last["errors"] == 0
+    out = capsys.readouterr().out  # before the first batch: what its frames take; at the end: the measured peak
+    assert re.search(r"memory     a batch of \d+ trajectories x \d+ steps holds [\d.]+ GB of frames; read in this process \(no workers\)", out)
+    assert re.search(r"memory     peak [\d.]+ GB \(this process", out)
