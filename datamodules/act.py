@@ -85,7 +85,7 @@ class ACTDataModule(EpisodeDataModule):
         super().__init__(data_dir, lowdim_keys=keys, cameras=cams if obs_mode == "images" else [], image_size=image_size,
                          batch_size=batch_size, val_fraction=val_fraction, split_seed=split_seed, num_workers=num_workers,
                          bucket=bucket)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         self.task, self.obs_mode, self.shift_frames = task, obs_mode, augment
         self.num_episodes, self.allow_generate, self.gen_seed, self.compression = num_episodes, generate, gen_seed, compression
         self.gen_height, self.gen_width = gen_height, gen_width

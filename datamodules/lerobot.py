@@ -462,7 +462,7 @@ class LeRobotDataModule(TrajectoryDataModule):
                  split_seed: int = 0, batch_size: int = 8, num_workers: int = 0, bucket: bool = True,
                  augment_noise: float = 0.0) -> None:
         super().__init__(None, image_size, batch_size, val_fraction, split_seed, num_workers, bucket, augment_noise)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         if stats not in ("recompute", "dataset"):
             raise ValueError(f"stats must be 'recompute' or 'dataset', got {stats!r}")
         if task_embedding not in ("auto", "learned", "text", "none"):

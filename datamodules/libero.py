@@ -86,7 +86,7 @@ class LiberoDataModule(TrajectoryDataModule):
                  settle_steps: int = 5, augment_noise: float = 0.0) -> None:
         super().__init__(list(obs_keys or DEFAULT_KEYS), None, batch_size, val_fraction, split_seed, num_workers, bucket,
                          augment_noise)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         if task_embedding not in ("learned", "text", "none"):
             raise ValueError(f"task_embedding must be 'learned', 'text' or 'none', got {task_embedding!r}")
         if task_embedding == "text" and not (text_encoder and Path(text_encoder).is_dir()):

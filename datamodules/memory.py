@@ -44,7 +44,7 @@ class MemoryDataModule(EpisodeDataModule):
     ) -> None:
         super().__init__(data_dir, lowdim_keys=["state"], cameras=[], batch_size=batch_size, val_fraction=val_fraction,
                          split_seed=split_seed, num_workers=num_workers, bucket=bucket, augment_noise=augment_noise)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         self.env_kwargs = dict(task=task, n_targets=n_targets, cue_steps=cue_steps, delay=delay, dwell=dwell, obs_noise=obs_noise)
         self.num_episodes, self.gen_seed = num_episodes, gen_seed
         MemoryTaskEnv(**self.env_kwargs)  # validate the settings now, not after the data loaders start

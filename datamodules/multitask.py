@@ -132,7 +132,7 @@ class MultiTaskDataModule(TrajectoryDataModule):
     def __init__(self, tasks: list[dict[str, Any]], names: list[str] | None = None, task_index: int | None = None,
                  batch_size: int = 16, num_workers: int = 0, bucket: bool = True, split_seed: int = 0) -> None:
         super().__init__(None, None, batch_size, 0.0, split_seed, num_workers, bucket)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         if not tasks:
             raise ValueError("MultiTaskDataModule: no tasks")
         self.modules = [instantiate(spec, f"tasks[{i}]") for i, spec in enumerate(tasks)]

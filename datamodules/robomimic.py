@@ -54,7 +54,7 @@ class RobomimicDataModule(TrajectoryDataModule):
     ) -> None:
         super().__init__(list(obs_keys or LOWDIM_KEYS), None, batch_size, val_fraction, split_seed, num_workers, bucket,
                          augment_noise)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         self.path = Path(path)
         self.train_filter, self.valid_filter = train_filter, valid_filter
         self.generate_task, self.generate_episodes, self.generate_images = generate_task, generate_episodes, generate_images

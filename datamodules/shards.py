@@ -272,7 +272,7 @@ class ShardDataModule(TrajectoryDataModule):
     def __init__(self, path: str = "data/shards", url_template: str | None = None, batch_size: int = 16,
                  shuffle_buffer: int = 16, bucket: bool = True, bucket_pool: int = 16, num_workers: int = 0, seed: int = 0) -> None:
         super().__init__(None, None, batch_size, 0.0, seed, num_workers, bucket)
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as data.* by the run metadata; merged with the model's they could clash (e.g. horizon)
         self.path = path
         self.url_template = url_template or (path.rstrip("/") + "/{name}")
         if "{name}" not in self.url_template:

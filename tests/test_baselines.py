@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO
+from conftest import REPO, mlflow_client
 from datamodules.base import WindowDataset, window_loader
 from mtil.baselines import ACTModule, DiffusionModule, module_class
 from mtil.baselines.act import ACTPolicy
@@ -281,3 +281,19 @@ def test_window_of_an_episode_file_reads_the_same_frames_as_the_whole_episode(tm
     windows = WindowDataset(ds, WindowSpec(obs_steps=2, action_steps=2))
     assert torch.equal(windows[0][OBS]["top"], whole[OBS]["top"][[0, 0]])  # the first read finds the camera
     assert torch.equal(windows[4][OBS]["top"], whole[OBS]["top"][[3, 4]])  # later ones read only the window
+
+
+@pytest.mark.parametrize("config, data", [
+    ("robomimic_lift_dp_cpu.yaml", ["--data.init_args.path", "data/lift.hdf5", "--data.init_args.generate_episodes", "2"]),
+    ("robomimic_lift_act.yaml", ["--data.init_args.path", "data/lift.hdf5", "--data.init_args.generate_episodes", "2"]),
+])
+def test_baselines_on_robomimic_train_with_mlflow_logging(workdir, config, data):
+    """With the MLflow logger on (as a user runs them): Diffusion Policy's ``horizon`` (16 predicted actions) and
+    the Robomimic data's ``horizon`` (the rollout step limit) once clashed when Lightning merged the model's and
+    the data's hyper-parameters, and every DP fit on Robomimic stopped before its first step."""
+    cli = cli_main(["fit", "--config", str(REPO / "conf" / "baselines" / config), "--trainer.max_steps", "1",
+                    "--trainer.enable_progress_bar", "false", "--trainer.callbacks.episodes", "1",
+                    "--trainer.callbacks.max_steps", "3", "--checkpoint.root_dir", "ck", *data])
+    assert cli.trainer.global_step == 1
+    run = mlflow_client().get_run(cli.trainer.logger.run_id)
+    assert run.data.params["data.path"] == "data/lift.hdf5" and run.info.status == "FINISHED"
