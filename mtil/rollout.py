@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
+import psutil
 import torch
 from torch import Tensor
 from tqdm import tqdm
@@ -106,6 +107,11 @@ def obs_for_policy(obs: Any, policy: Policy) -> dict[str, np.ndarray]:
     return {keys[0]: np.asarray(obs)}
 
 
+def memory_reserve() -> int:
+    """Bytes of memory ``run_episodes`` leaves free when it opens environments: 2 GB or 15% of the machine."""
+    return max(2 * 1024**3, int(0.15 * psutil.virtual_memory().total))
+
+
 def run_episodes(
     policy: Policy,
     make_env: EnvFactory,
@@ -115,22 +121,49 @@ def run_episodes(
     record_first: bool = False,
     deadline: float | None = None,
     progress: str | None = None,
+    reserve_bytes: int | None = None,
 ) -> tuple[list[EpisodeResult], list[np.ndarray]]:
     """Run one episode per seed; returns the results and, if ``record_first``, the frames of the first episode.
 
+    The episodes run in lockstep, one batched policy step for all of them, in as many groups as memory needs:
+    environments are opened one after another while more than ``reserve_bytes`` (default ``memory_reserve()``)
+    stay available, and the seeds left over run as the next group (rendering simulators can take 0.3 GB each:
+    50 Robomimic image environments at once took 18.7 GB).
     An environment that raises is reported in its ``EpisodeResult.error``; the other episodes go on.
     ``deadline`` (a ``time.monotonic()`` value) stops every episode still running as a timeout.
     ``progress``: a bar with this title over the control steps, with the episodes done and their success so far.
     """
+    reserve = memory_reserve() if reserve_bytes is None else reserve_bytes
+    results: list[EpisodeResult] = []
+    frames: list[np.ndarray] = []
+    rest = [int(s) for s in seeds]
+    group = 0
+    while rest:
+        group += 1
+        part = f"{progress}, group {group}" if progress and group > 1 else progress
+        done, recorded, rest = _run_group(policy, make_env, rest, aggregation, max_steps, record_first and group == 1,
+                                          deadline, part, reserve)
+        results += done
+        frames = frames or recorded
+    return results, frames
+
+
+def _run_group(policy: Policy, make_env: EnvFactory, seeds: list[int], aggregation: AggregationConfig | None,
+               max_steps: int | None, record_first: bool, deadline: float | None, progress: str | None,
+               reserve: int) -> tuple[list[EpisodeResult], list[np.ndarray], list[int]]:
+    """The episodes of the seeds that fit in memory, in lockstep: (their results, frames, the seeds left)."""
     agg_cfg = control_aggregation(policy, aggregation)
     policy = policy.eval()
     device = next(policy.parameters()).device
-    results = [EpisodeResult(int(s)) for s in seeds]
     envs: list[Any] = []
     obs: list[Any] = []
     live = []
     frames: list[np.ndarray] = []
+    results: list[EpisodeResult] = []
     for i, seed in enumerate(seeds):
+        if envs and psutil.virtual_memory().available < reserve:
+            break  # the rest run once these have finished
+        results.append(EpisodeResult(int(seed)))
         try:
             env = make_env(render_mode="rgb_array" if record_first and i == 0 else None)
             o, _ = env.reset(seed=int(seed))
@@ -142,8 +175,9 @@ def run_episodes(
             envs.append(None)
             obs.append(None)
             live.append(False)
+    seeds, rest = seeds[: len(envs)], seeds[len(envs):]
     if not any(live):
-        return results, frames
+        return results, frames, rest
     template = next(o for o in obs if o is not None)
     obs = [o if o is not None else template for o in obs]
     horizon = max_steps or max((getattr(e, "horizon", 0) or 0) for e in envs if e is not None) or 1000
@@ -203,7 +237,7 @@ def run_episodes(
                 env.close()
             except Exception:  # noqa: BLE001
                 pass
-    return results, frames
+    return results, frames, rest
 
 
 def _worker(policy_state: tuple[type, dict, dict], make_env: EnvFactory, seeds: list[int], agg: AggregationConfig,

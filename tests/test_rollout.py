@@ -6,6 +6,7 @@ import json
 import os
 from functools import partial
 
+import numpy as np
 import pytest
 import torch
 
@@ -47,6 +48,31 @@ def test_batched_rollouts_match_single_episodes(agg):
     batched, _ = run_episodes(p, make, [1, 2, 3], agg)
     singles = [run_episodes(p, make, [s], agg)[0][0] for s in (1, 2, 3)]
     assert [(r.length, r.ret, r.success) for r in batched] == [(r.length, r.ret, r.success) for r in singles]
+
+
+def test_episodes_run_in_groups_when_memory_is_short_with_the_same_results():
+    """Environments are opened while memory is left: with none to spare every episode is its own group, and the
+    results (and the recorded first episode) are those of one lockstep batch."""
+    p = tiny_policy()
+    open_now, most = [0], [0]
+
+    class Counted(MemoryTaskEnv):
+        def __init__(self, **kw):
+            super().__init__("cue", delay=4, **kw)
+            open_now[0] += 1
+            most[0] = max(most[0], open_now[0])
+
+        def close(self):
+            open_now[0] -= 1
+            super().close()
+
+    together, frames = run_episodes(p, Counted, [1, 2, 3, 4], record_first=True)
+    assert most[0] == 4 and open_now[0] == 0  # memory to spare: one group of four
+    most[0] = 0
+    grouped, grouped_frames = run_episodes(p, Counted, [1, 2, 3, 4], record_first=True, reserve_bytes=1 << 60)
+    assert [r.seed for r in grouped] == [1, 2, 3, 4] and most[0] == 1 and open_now[0] == 0
+    assert [(r.length, r.ret, r.success) for r in grouped] == [(r.length, r.ret, r.success) for r in together]
+    assert len(frames) == len(grouped_frames) > 1 and all(np.array_equal(a, b) for a, b in zip(frames, grouped_frames))
 
 
 def test_crashing_env_is_reported_not_raised():
