@@ -108,8 +108,9 @@ def obs_for_policy(obs: Any, policy: Policy) -> dict[str, np.ndarray]:
 
 
 def memory_reserve() -> int:
-    """Bytes of memory ``run_episodes`` leaves free when it opens environments: 2 GB or 15% of the machine."""
-    return max(2 * 1024**3, int(0.15 * psutil.virtual_memory().total))
+    """Bytes of memory ``run_episodes`` leaves free when it opens environments: half of what is available when
+    it starts (the rest of the machine — a fit, other jobs — keeps room to grow), and at least 2 GB."""
+    return max(2 * 1024**3, psutil.virtual_memory().available // 2)
 
 
 def run_episodes(
@@ -126,9 +127,9 @@ def run_episodes(
     """Run one episode per seed; returns the results and, if ``record_first``, the frames of the first episode.
 
     The episodes run in lockstep, one batched policy step for all of them, in as many groups as memory needs:
-    environments are opened one after another while more than ``reserve_bytes`` (default ``memory_reserve()``)
-    stay available, and the seeds left over run as the next group (rendering simulators can take 0.3 GB each:
-    50 Robomimic image environments at once took 18.7 GB).
+    environments are opened one after another while more than ``reserve_bytes`` (default ``memory_reserve()``:
+    half of what is available at the start) stay available, and the seeds left over run as the next group
+    (rendering simulators can take 0.3 GB each: 50 Robomimic image environments at once took 18.7 GB).
     An environment that raises is reported in its ``EpisodeResult.error``; the other episodes go on.
     ``deadline`` (a ``time.monotonic()`` value) stops every episode still running as a timeout.
     ``progress``: a bar with this title over the control steps, with the episodes done and their success so far.
