@@ -169,12 +169,15 @@ class EpisodeDataset(Dataset):
         return len(self.files)
 
     def lengths(self) -> list[int]:
-        """Steps of every episode, from the file metadata only (no arrays read)."""
-        out = []
-        for p in self.files:
-            with _open(p) as f:
-                out.append(int(_dataset(f, p, "action").shape[0]))
-        return out
+        """Steps of every episode, from the file metadata only (no arrays read); read once, then remembered (the
+        loader, the batch padding and the start-up notes all ask)."""
+        if getattr(self, "_lengths", None) is None:
+            out = []
+            for p in self.files:
+                with _open(p) as f:
+                    out.append(int(_dataset(f, p, "action").shape[0]))
+            self._lengths = out
+        return list(self._lengths)
 
     def lowdim_arrays(self, i: int) -> dict[str, np.ndarray]:
         ep = read_episode(self.files[i], self.lowdim_keys, (), self.action_dim)

@@ -63,14 +63,11 @@ def pad_trajectories(items: Iterable[Mapping[str, Any]], lengths: Sequence[int] 
     for i, item in enumerate(items):
         if i >= n:
             raise ValueError(f"pad_trajectories: more items than the {n} lengths given")
-        arrays = {**{f"{OBS}/{k}": item[OBS][k] for k in item[OBS]}, ACTION: item[ACTION]}
+        arrays = {**{f"{OBS}/{k}": _as_tensor(item[OBS][k]) for k in item[OBS]}, ACTION: _as_tensor(item[ACTION])}
         if not out:
             keys = list(item[OBS])
-            for k, a in arrays.items():
-                t = _as_tensor(a)
-                out[k] = _padded_like(t, (n, seqlen, *t.shape[1:]))
-        for k, a in arrays.items():
-            t = _as_tensor(a)
+            out = {k: _padded_like(t, (n, seqlen, *t.shape[1:])) for k, t in arrays.items()}
+        for k, t in arrays.items():
             if len(t) != lens[i]:
                 raise ValueError(f"pad_trajectories: item {i} ({k}) has {len(t)} steps, its length says {int(lens[i])}")
             out[k][i, : len(t)] = t
