@@ -36,7 +36,8 @@ MTIL_FULL = {"memory_cue": ["memory.yaml"], "memory_sequence": ["memory_sequence
              "act_cube_lowdim": ["act_lowdim.yaml"], "act_insertion_lowdim": ["act_insertion_lowdim.yaml"],
              "robomimic_lift": ["robomimic_lift.yaml"], "robomimic_can": ["robomimic_can.yaml"],
              "robomimic_square": ["robomimic_square.yaml"], "act_sequential_lowdim": ["act_sequential_lowdim.yaml"],
-             "robomimic_lift_image": ["robomimic_lift_image.yaml"], "robomimic_can_image": ["robomimic_can_image.yaml"]}
+             "robomimic_lift_image": ["robomimic_lift_image.yaml"], "robomimic_can_image": ["robomimic_can_image.yaml"],
+             "act_cube_image": ["act_cpu.yaml"], "act_insertion_image": ["act_insertion_cpu.yaml"]}
 
 
 def mtil_variant(variant: str, extra: list[str] | None) -> dict[str, list[str]]:

@@ -7,7 +7,7 @@
 # python -m mtil fit --config conf/act_cpu.yaml
 base: act.yaml
 trainer:
-  max_epochs: 200
+  max_epochs: 120
   check_val_every_n_epoch: 10
   precision: bf16-mixed
   logger:
@@ -17,8 +17,8 @@ trainer:
   callbacks:
     - class_path: callbacks.rollout.RolloutCallback
       init_args:
-        every_n_epochs: 50
-        episodes: 50
+        every_n_epochs: 40
+        episodes: 10
 checkpoint:
   root_dir: checkpoints/act_sim_transfer_cube_cpu
 data:
