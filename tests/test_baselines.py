@@ -253,6 +253,20 @@ def test_compare_runs_resumes_and_prints_the_paper_table(workdir):
     assert len((workdir / "cmp" / "runs.jsonl").read_text().splitlines()) == 1
 
 
+def test_every_compare_run_names_configs_that_exist():
+    """Each (method, task) of benchmarks/compare.py points at config files in conf/ (a typo would surface only
+    hours into a comparison)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("compare", REPO / "benchmarks" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    missing = [(m, t, f) for m, (_, tasks) in compare.METHODS.items() for t, argv in tasks.items()
+               for f in argv if f.endswith(".yaml") and not (REPO / "conf" / f).is_file()]
+    assert not missing, missing
+    assert {"act_cube_image", "act_insertion_image"} <= set(compare.TASKS)
+
+
 def test_dp_actions_are_range_normalised_as_its_sampler_assumes():
     """Diffusion Policy's sampler clips to [-1, 1]: its actions are scaled by the data's min and max, not z-scored."""
     dp = DiffusionPolicy({"state": [1]}, 2, down_dims=[8, 16], step_dim=8, groups=4)
