@@ -1,9 +1,9 @@
 # conf/act.yaml sized for a CPU: ACT's sim_transfer_cube from the top camera (+ qpos), frames generated and
 # rendered at 96x128 with the cheap render settings (no shadows or multisampling, in generation and rollouts
 # alike), a small CNN with spatial softmax from scratch, random crops to 88x120, bf16 autocast (the fastest CPU
-# setting in benchmarks/encoder_throughput.py). Not yet trained to its goal (issue vision-cpu). Measured start-up
-# pace on the 2-core development CPU: 8.6 s per step, 51 s per epoch (45 episodes, batch 8), so 200 epochs take
-# about 2.9 h there (generation of the 50 episodes: about 5 min).
+# setting in benchmarks/encoder_throughput.py). NOT yet a working recipe (issue vision-cpu, RESULTS §12): trained
+# here for 120 epochs (720 steps, 7743 s on 2 threads) it reached val/loss 0.0154, still falling, and 0% success:
+# at 96x128 the cube is 12 pixels of the frame. Generation of the 50 episodes: about 6 min.
 # python -m mtil fit --config conf/act_cpu.yaml
 base: act.yaml
 trainer:
