@@ -164,6 +164,7 @@ class EpisodeDataset(Dataset):
         self.files, self.lowdim_keys, self.cameras = files, lowdim_keys, cameras
         self.action_dim, self.image_size = action_dim, image_size
         self.feature_dirs: dict[str, Path] = {}  # camera -> cached frozen-backbone features (episode_i.npy)
+        self._lengths: list[int] | None = None  # read from the files on first use
 
     def __len__(self) -> int:
         return len(self.files)
@@ -171,7 +172,7 @@ class EpisodeDataset(Dataset):
     def lengths(self) -> list[int]:
         """Steps of every episode, from the file metadata only (no arrays read); read once, then remembered (the
         loader, the batch padding and the start-up notes all ask)."""
-        if getattr(self, "_lengths", None) is None:
+        if self._lengths is None:
             out = []
             for p in self.files:
                 with _open(p) as f:
