@@ -1,13 +1,15 @@
-# conf/act.yaml sized for a CPU: ACT's sim_transfer_cube from the top camera (+ qpos), frames generated and
-# rendered at 96x128 with the cheap render settings (no shadows or multisampling, in generation and rollouts
-# alike), a small CNN with spatial softmax from scratch, random crops to 88x120, bf16 autocast (the fastest CPU
-# setting in benchmarks/encoder_throughput.py). NOT yet a working recipe (issue vision-cpu, RESULTS §12): trained
-# here for 120 epochs (720 steps, 7743 s on 2 threads) it reached val/loss 0.0154, still falling, and 0% success:
-# at 96x128 the cube is 12 pixels of the frame. Generation of the 50 episodes: about 6 min.
+# conf/act.yaml sized for a CPU: ACT's sim_transfer_cube from the top camera (+ qpos). The camera renders at
+# 240x320 with the cheap settings (no shadows or multisampling, in generation and rollouts alike) and the policy
+# sees its 96x128 table region around the cube's spawn box (data.gen_roi): the cube covers ~80 pixels there, 12
+# in a whole 96x128 frame. A small CNN with spatial softmax from scratch, random crops to 88x120, bf16 autocast
+# (the fastest CPU setting in benchmarks/encoder_throughput.py), 100 epochs. Why the region: whole 96x128 frames
+# trained 120 epochs to 0% (RESULTS §12), and benchmarks/cube_localisation.py finds the cube to 0.2 cm in the
+# region and not at all (7.9 cm, the spread of its positions) in the whole frame. Generating the 50 episodes:
+# about 9 min. Result and time of this config: RESULTS §12.
 # python -m mtil fit --config conf/act_cpu.yaml
 base: act.yaml
 trainer:
-  max_epochs: 120
+  max_epochs: 100
   check_val_every_n_epoch: 10
   precision: bf16-mixed
   logger:
@@ -17,16 +19,17 @@ trainer:
   callbacks:
     - class_path: callbacks.rollout.RolloutCallback
       init_args:
-        every_n_epochs: 40
+        every_n_epochs: 50
         episodes: 10
 checkpoint:
   root_dir: checkpoints/act_sim_transfer_cube_cpu
 data:
   class_path: datamodules.act.ACTDataModule
   init_args:
-    data_dir: data/act/sim_transfer_cube_96x128
-    gen_height: 96
-    gen_width: 128
+    data_dir: data/act/sim_transfer_cube_roi96x128
+    gen_height: 240
+    gen_width: 320
+    gen_roi: [92, 116, 96, 128]  # the table around the cube's spawn box, from a 240x320 render
     fast_render: true
     num_workers: 0
 model:

@@ -13,5 +13,6 @@ checkpoint:
 data:
   class_path: datamodules.act.ACTDataModule
   init_args:
-    data_dir: data/act/sim_insertion_96x128
+    data_dir: data/act/sim_insertion_roi96x128
+    gen_roi: [92, 96, 96, 128]  # the table around both spawn boxes (socket left, peg right), from a 240x320 render
     task: sim_insertion

@@ -9,11 +9,13 @@ disabled, ``/observations/env_state``.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from collections.abc import Callable
 from functools import partial
 from typing import Any, Literal
 
+import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -48,6 +50,9 @@ class ACTDataModule(EpisodeDataModule):
             gzip-compressed by default; null: uncompressed, as ACT writes them).
         fast_render: render generated frames and rollouts without shadows and multisampling (cheaper; ACT's
             recordings have both, which is the default). The two must agree, so it is one setting.
+        gen_roi: [top, left, height, width]: the region of each ``gen_height`` x ``gen_width`` render that is
+            stored and observed, in generation and rollouts alike (``AlohaEnv``'s ``roi``); the episodes must have
+            been written with the same region (checked). None: whole frames.
         gen_cameras: cameras rendered when generating (default: ``cameras`` in images mode, none in lowdim mode,
             which makes generation ~10x faster).
         cache_features: with a frozen image encoder (``model.encoder.frozen: true``), compute its backbone
@@ -72,6 +77,7 @@ class ACTDataModule(EpisodeDataModule):
         gen_cameras: list[str] | None = None,
         cache_features: bool = False,
         fast_render: bool = False,
+        gen_roi: list[int] | None = None,
         batch_size: int = 8,
         val_fraction: float = 0.1,
         split_seed: int = 0,
@@ -94,6 +100,12 @@ class ACTDataModule(EpisodeDataModule):
             raise ValueError("cache_features and augment exclude each other (cached features cannot be shifted)")
         self.cache_features = cache_features
         self.fast_render = fast_render
+        from mtil.envs.aloha import check_roi
+
+        self.gen_roi = check_roi(gen_roi, gen_height, gen_width)
+        self.region_checked = False
+        if self.gen_roi is not None and image_size is not None:
+            raise ValueError("data.gen_roi and data.image_size exclude each other: choose the region's size with gen_roi")
 
     @property
     def cached_features(self) -> list[str]:
@@ -102,6 +114,9 @@ class ACTDataModule(EpisodeDataModule):
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         if self.data_dir.is_dir() and list_episodes(self.data_dir):
             shapes, action_dim = self.file_spec()
+            if self.obs_mode == "images" and not self.region_checked:
+                self.check_region()
+                self.region_checked = True
             if self.obs_mode == "lowdim" and "env_state" not in shapes:
                 cams = sorted(k for k, v in shapes.items() if len(v) == 3)
                 raise ValueError(
@@ -111,7 +126,19 @@ class ACTDataModule(EpisodeDataModule):
         from mtil.envs.aloha import ENV_STATE_DIM
 
         lowdim = {"qpos": (14,), "qvel": (14,), "env_state": (ENV_STATE_DIM[self.task],)}
-        return {**lowdim, **{c: (self.gen_height, self.gen_width, 3) for c in self.gen_cameras}}, 14
+        h, w = (self.gen_roi[2], self.gen_roi[3]) if self.gen_roi else (self.gen_height, self.gen_width)
+        return {**lowdim, **{c: (h, w, 3) for c in self.gen_cameras}}, 14
+
+    def check_region(self) -> None:
+        """The episodes' frames must be the region of the render that ``gen_roi`` asks for (rollouts render it)."""
+        first = list_episodes(self.data_dir)[0]
+        with h5py.File(first, "r") as f:
+            stored = json.loads(f.attrs.get("mtil_info", "{}")).get("roi")
+        want = list(self.gen_roi) if self.gen_roi else None
+        if stored != want:
+            raise ValueError(f"{first}: its frames are {'region ' + str(stored) if stored else 'whole renders'}, but "
+                             f"data.gen_roi is {want}: set gen_roi to match, or point data_dir at episodes generated "
+                             f"with it")
 
     def _have(self) -> int:
         return len(list_episodes(self.data_dir)) if self.data_dir.is_dir() else 0
@@ -126,7 +153,8 @@ class ACTDataModule(EpisodeDataModule):
         print(f"{self.data_dir} holds {have} of {self.num_episodes} episodes: generating the rest with the scripted "
               f"{self.task} policy ...")
         stats = generate_act_episodes(self.task, self.num_episodes, self.data_dir, self.gen_cameras, self.gen_height,
-                                      self.gen_width, self.compression, seed=self.gen_seed, fast_render=self.fast_render)
+                                      self.gen_width, self.compression, seed=self.gen_seed, fast_render=self.fast_render,
+                                      roi=self.gen_roi)
         print(f"generated {stats['written']} episodes in {stats['seconds']:.0f} s ({stats['success_rate']:.0%} of replays succeeded)")
 
     def augment(self, batch: dict[str, Any]) -> dict[str, Any]:
@@ -168,6 +196,9 @@ class ACTDataModule(EpisodeDataModule):
     def env_factory(self) -> Callable[..., Any]:
         from mtil.envs.aloha import AlohaEnv
 
+        if self.gen_roi is not None:  # render as generated, observe the region
+            return partial(AlohaEnv, self.task, cameras=tuple(self.camera_args), height=self.gen_height,
+                           width=self.gen_width, fast_render=self.fast_render, roi=self.gen_roi)
         spec = self.obs_spec
         h, w = spec[self.camera_args[0]][1:] if self.camera_args else (self.gen_height, self.gen_width)
         return partial(AlohaEnv, self.task, cameras=tuple(self.camera_args), height=int(h), width=int(w),

@@ -76,20 +76,23 @@ def gigabytes(n: float) -> str:
 
 def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Sequence[str] = ("top",), height: int = 480,
                           width: int = 640, compression: str | None = DEFAULT_COMPRESSION, env_state: bool = True,
-                          seed: int = 0, max_attempts: int | None = None, fast_render: bool = False) -> dict[str, Any]:
+                          seed: int = 0, max_attempts: int | None = None, fast_render: bool = False,
+                          roi: Sequence[int] | None = None) -> dict[str, Any]:
     """Write ``episodes`` successful scripted episodes to ``out``, continuing after those already there.
     Frames are rendered as ACT's recordings are (shadows, multisampling) unless ``fast_render``; the image
     datasets are gzip-compressed unless ``compression`` is None ("none" on the command line). Before it starts it
     prints the frames' uncompressed size (and stops when that cannot fit the disk uncompressed), after the first
-    episode the size it projects on disk.
+    episode the size it projects on disk. ``roi`` (top, left, height, width) stores only that region of each
+    ``height`` x ``width`` frame (``AlohaEnv``'s ``roi``).
 
     Failed replays are not written (ACT's criterion: max reward 4). Returns counts, success rate and timing, and
     for ``sim_sequential_insertion`` the reasons of the failed attempts. Its episodes also store ``/stage``, the
     number of stages reached by each step.
     """
-    from mtil.envs.aloha import AlohaEnv
+    from mtil.envs.aloha import AlohaEnv, check_roi
     from mtil.envs.aloha_scripted import generate_demonstration
 
+    roi = check_roi(roi, height, width)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     existing = list_episodes(out)
@@ -97,6 +100,9 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     for p in existing:
         with h5py.File(p, "r") as f:
             info = json.loads(f.attrs.get("mtil_info", "{}"))
+        if info and info.get("roi") != (list(roi) if roi else None):
+            raise ValueError(f"{p}: written with roi {info.get('roi')}, asked for {list(roi) if roi else None}; "
+                             f"continue with the same region or write to another directory")
         next_seed = max(next_seed, int(info.get("seed", -1)) + 1)
     todo = episodes - len(existing)
     stats: dict[str, Any] = {"task": task, "written": 0, "attempts": 0, "already_there": len(existing), "seconds": 0.0,
@@ -105,17 +111,19 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
         return stats
     from mtil.envs.aloha import TASK_LEN
 
-    raw = image_bytes(todo, TASK_LEN[task], cameras, height, width)
+    stored_h, stored_w = (roi[2], roi[3]) if roi else (height, width)
+    raw = image_bytes(todo, TASK_LEN[task], cameras, stored_h, stored_w)
     free = shutil.disk_usage(out).free
     if cameras:
-        print(f"act/{task}: {todo} episodes x {TASK_LEN[task]} steps x {len(cameras)} camera(s) at {height}x{width}: "
+        where = f"{stored_h}x{stored_w}" + (f" (region {list(roi)} of a {height}x{width} render)" if roi else "")
+        print(f"act/{task}: {todo} episodes x {TASK_LEN[task]} steps x {len(cameras)} camera(s) at {where}: "
               f"{gigabytes(raw)} of frames uncompressed, written {compression or 'uncompressed'}; {gigabytes(free)} free "
               f"in {out}", flush=True)
         if compression is None and raw > free:
             raise OSError(f"{out}: {gigabytes(raw)} of uncompressed frames do not fit the {gigabytes(free)} free; "
                           f"compress (--compression gzip), lower --height/--width, or write elsewhere")
     ee_env = AlohaEnv(task, mode="ee", fast_render=True)  # renders nothing
-    joint_env = AlohaEnv(task, cameras=cameras, height=height, width=width, fast_render=fast_render)
+    joint_env = AlohaEnv(task, cameras=cameras, height=height, width=width, fast_render=fast_render, roi=roi)
     max_attempts = max_attempts or 3 * todo + 10
     t0 = time.perf_counter()
     bar = tqdm(total=todo, desc=f"act/{task}", unit="episode")
@@ -129,7 +137,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                 lowdim["env_state"] = demo.env_state
             write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
                           info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward,
-                                "fast_render": fast_render},
+                                "fast_render": fast_render, **({"roi": list(roi)} if roi else {})},
                           extra=None if demo.stage is None else {"stage": demo.stage})
             stats["final_success"] += int(demo.final_reward >= 4)
             stats["written"] += 1

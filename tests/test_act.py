@@ -192,3 +192,30 @@ def test_cached_frozen_features_match_live_frames(tmp_path):
     with pytest.raises(ValueError, match="frozen"):
         m2 = MTILModule(dm.obs_spec, dm.action_dim, chunk_size=4, backbone=BackboneConfig(d_model=16, n_layers=1, d_state=8, headdim=8))
         dm.attach_feature_cache(m2.policy.encoder)
+
+
+def test_region_of_interest_is_the_same_crop_in_generation_and_rollouts(tmp_path):
+    from mtil.envs.aloha import AlohaEnv
+
+    roi = [10, 20, 24, 32]
+    whole = AlohaEnv("sim_transfer_cube", cameras=("top",), height=48, width=64, fast_render=True)
+    part = AlohaEnv("sim_transfer_cube", cameras=("top",), height=48, width=64, fast_render=True, roi=roi)
+    full, crop = whole.reset(seed=5)[0]["top"], part.reset(seed=5)[0]["top"]
+    assert crop.shape == (3, 24, 32) == part.observation_space["top"].shape
+    np.testing.assert_array_equal(crop, full[:, 10:34, 20:52])
+    with pytest.raises(ValueError, match=r"roi \[40, 0, 24, 32\] must be .* inside the 48x64 frame"):
+        AlohaEnv("sim_transfer_cube", cameras=("top",), height=48, width=64, roi=[40, 0, 24, 32])
+
+    out = tmp_path / "roi"
+    generate_act_episodes("sim_transfer_cube", 1, out, ("top",), 48, 64, seed=5, fast_render=True, roi=roi)
+    dm = ACTDataModule(str(out), gen_height=48, gen_width=64, gen_roi=roi, fast_render=True, generate=False, num_episodes=1)
+    assert dm.obs_spec["top"] == [3, 24, 32]
+    with h5py.File(out / "episode_0.hdf5", "r") as f:
+        np.testing.assert_array_equal(f["observations/images/top"][0], crop.transpose(1, 2, 0))
+    env = dm.env_factory()()
+    np.testing.assert_array_equal(env.reset(seed=5)[0]["top"], crop)  # rollouts observe what training saw
+    # episodes written with another region (or whole frames) are refused, naming the file and both settings
+    with pytest.raises(ValueError, match=r"episode_0.hdf5: its frames are region \[10, 20, 24, 32\], but data.gen_roi is None"):
+        _ = ACTDataModule(str(out), gen_height=48, gen_width=64, generate=False, num_episodes=1).obs_spec
+    with pytest.raises(ValueError, match=r"written with roi \[10, 20, 24, 32\], asked for \[0, 0, 24, 32\]"):
+        generate_act_episodes("sim_transfer_cube", 2, out, ("top",), 48, 64, roi=[0, 0, 24, 32])

@@ -47,6 +47,16 @@ def sample_object_poses(task: str, seed: int) -> np.ndarray:
     return np.concatenate(sample_insertion_pose(seed))
 
 
+def check_roi(roi: Sequence[int] | None, height: int, width: int) -> tuple[int, int, int, int] | None:
+    """``roi`` as (top, left, height, width) inside a ``height`` x ``width`` frame, or a ValueError naming it."""
+    if roi is None:
+        return None
+    box = tuple(int(v) for v in roi)
+    if len(box) != 4 or min(box) < 0 or min(box[2:]) < 1 or box[0] + box[2] > height or box[1] + box[3] > width:
+        raise ValueError(f"roi {list(roi)} must be [top, left, height, width] inside the {height}x{width} frame")
+    return box  # type: ignore[return-value]
+
+
 def fast_render_settings(physics: Any) -> None:
     physics.model.vis.quality.shadowsize = 0
     physics.model.vis.quality.offsamples = 0
@@ -68,13 +78,18 @@ def _make_tasks():
     class _CameraMixin:
         cameras: Sequence[str] = ()
         height, width = 480, 640
+        roi: tuple[int, int, int, int] | None = None
         object_poses: np.ndarray | None = None
 
         def get_observation(self, physics):  # only what is asked for
             obs = {"qpos": self.get_qpos(physics), "qvel": self.get_qvel(physics),
                    "env_state": physics.data.qpos.copy()[16:], "images": {}}
             for cam in self.cameras:
-                obs["images"][cam] = physics.render(height=self.height, width=self.width, camera_id=cam)
+                frame = physics.render(height=self.height, width=self.width, camera_id=cam)
+                if self.roi is not None:
+                    top, left, h, w = self.roi
+                    frame = np.ascontiguousarray(frame[top : top + h, left : left + w])
+                obs["images"][cam] = frame
             if hasattr(physics.data, "mocap_pos") and physics.model.nmocap:
                 obs["mocap_pose_left"] = np.concatenate([physics.data.mocap_pos[0], physics.data.mocap_quat[0]])
                 obs["mocap_pose_right"] = np.concatenate([physics.data.mocap_pos[1], physics.data.mocap_quat[1]])
@@ -144,6 +159,8 @@ class AlohaEnv(gym.Env):
         task: one of ``TASKS``.
         cameras: cameras rendered into the observation (``top``, ``angle``, ``left_pillar``, ...); none for low-dim.
         height, width: camera resolution.
+        roi: (top, left, height, width): the region of the rendered frame that is observed (e.g. the table under
+            the top camera: more pixels on the objects for the same encoder cost); None: the whole frame.
         mode: ``joint`` (the benchmark and its rollouts) or ``ee`` (mocap control for scripted demonstrations).
         render_mode: ``rgb_array`` makes ``render()`` return the ``top`` camera (for videos).
         horizon: steps per episode (None: the task's, ``TASK_LEN``).
@@ -155,9 +172,10 @@ class AlohaEnv(gym.Env):
 
     def __init__(self, task: str = "sim_transfer_cube", cameras: Sequence[str] = (), height: int = 480, width: int = 640,
                  mode: Literal["joint", "ee"] = "joint", render_mode: str | None = None, horizon: int | None = None,
-                 fast_render: bool = False) -> None:
+                 fast_render: bool = False, roi: Sequence[int] | None = None) -> None:
         if task not in TASKS:
             raise ValueError(f"AlohaEnv: task must be one of {TASKS}, got {task!r}")
+        roi = check_roi(roi, height, width)
         from dm_control import mujoco
         from dm_control.rl import control
         from gym_aloha.constants import ASSETS_DIR, DT
@@ -177,12 +195,14 @@ class AlohaEnv(gym.Env):
             fix_mocap_welds(physics)
         joint_cls, ee_cls = _make_tasks()
         self._task = (ee_cls if mode == "ee" else joint_cls)(task)
-        self._task.cameras, self._task.height, self._task.width = self.cameras, height, width
+        self._task.cameras, self._task.height, self._task.width, self._task.roi = self.cameras, height, width, roi
+        self.roi = roi
+        obs_h, obs_w = (roi[2], roi[3]) if roi is not None else (height, width)
         self._env = control.Environment(physics, self._task, float("inf"), control_timestep=DT, flat_observation=False)
         spaces = {"qpos": gym.spaces.Box(-np.inf, np.inf, (14,), np.float32),
                   "qvel": gym.spaces.Box(-np.inf, np.inf, (14,), np.float32),
                   "env_state": gym.spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM[task],), np.float32)}
-        spaces.update({c: gym.spaces.Box(0, 255, (3, height, width), np.uint8) for c in self.cameras})
+        spaces.update({c: gym.spaces.Box(0, 255, (3, obs_h, obs_w), np.uint8) for c in self.cameras})
         self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (14 if mode == "joint" else 16,), np.float32)
         self.raw_obs: dict[str, Any] = {}

@@ -25,6 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     act.add_argument("--cameras", nargs="*", default=["top"], help="cameras to render (none for low-dim only)")
     act.add_argument("--height", type=int, default=480)
     act.add_argument("--width", type=int, default=640)
+    act.add_argument("--roi", type=int, nargs=4, metavar=("TOP", "LEFT", "H", "W"), default=None,
+                     help="store only this region of each --height x --width frame (e.g. the table under the top "
+                          "camera); train and roll out with data.init_args.gen_roi set to the same")
     act.add_argument("--compression", choices=["gzip", "lzf", "none"], default="gzip",
                      help="HDF5 compression of the image datasets (default gzip: h5py, and so ACT's loader, reads it "
                           "as it is; none: as ACT's record_sim_episodes.py writes them)")
@@ -54,7 +57,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
         stats = generate_act_episodes(args.task, args.episodes, args.out, args.cameras, args.height, args.width,
                                       None if args.compression == "none" else args.compression, env_state=not args.no_env_state, seed=args.seed,
-                                      fast_render=args.fast_render)
+                                      fast_render=args.fast_render, roi=args.roi)
         print(json.dumps(stats, indent=1))
         return stats
     if args.benchmark == "robomimic":

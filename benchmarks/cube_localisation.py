@@ -1,0 +1,103 @@
+"""How well can a from-scratch image encoder find ACT's cube? A supervised probe behind conf/act_cpu.yaml.
+
+Imitating the transfer-cube demonstrations from the top camera needs the cube's (x, y) from the frame to about a
+centimetre (the grasp's tolerance). This script trains the small CNN + spatial softmax of ``mtil.nn.encoders``
+(with a linear head) to regress the cube's (x, y) from reset frames of ``AlohaEnv``, for each way of framing the
+camera, and prints the held-out error. Same steps, batch, optimiser and seed for every variant.
+
+    python benchmarks/cube_localisation.py --steps 400
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+# torch's optimisers import triton (when installed) on their first step; importing it after MuJoCo has opened an
+# EGL context crashes the process, so it is imported first
+torch.optim.Adam([torch.zeros(1, requires_grad=True)]).step()
+
+from mtil.envs.aloha import AlohaEnv
+from mtil.nn.encoders import EncoderConfig, ImageEncoder
+
+# (name, render height, render width, region of interest (top, left, height, width) or None, random crop or None)
+VARIANTS = [
+    ("96x128 full frame, random crop 88x120", 96, 128, None, [88, 120]),
+    ("96x128 full frame, no crop", 96, 128, None, None),
+    ("96x128 table region of a 240x320 render, random crop 88x120", 240, 320, (92, 116, 96, 128), [88, 120]),
+    ("96x128 table region of a 240x320 render, no crop", 240, 320, (92, 116, 96, 128), None),
+]
+
+
+_ENVS: dict[tuple[int, int], AlohaEnv] = {}  # one per render size, kept alive (dropping a rendering env mid-run can crash EGL)
+
+
+def frames_and_targets(height: int, width: int, roi, n: int, seed0: int) -> tuple[torch.Tensor, torch.Tensor]:
+    if (height, width) not in _ENVS:
+        _ENVS[height, width] = AlohaEnv("sim_transfer_cube", cameras=("top",), height=height, width=width, fast_render=True)
+    env = _ENVS[height, width]
+    frames, xy = [], []
+    for s in range(seed0, seed0 + n):
+        obs, _ = env.reset(seed=s)
+        im = obs["top"]
+        if roi is not None:
+            top, left, h, w = roi
+            im = im[:, top : top + h, left : left + w]
+        frames.append(im)
+        xy.append(obs["env_state"][:2])
+    return torch.from_numpy(np.stack(frames)), torch.from_numpy(np.stack(xy)).float()
+
+
+def probe(train, test, crop, steps: int, batch: int, seed: int) -> float:
+    torch.manual_seed(seed)
+    enc = ImageEncoder(EncoderConfig(image_backbone="small_cnn", pool="spatial_softmax", crop=crop, image_features=64))
+    head = nn.Sequential(nn.ReLU(), nn.Linear(64, 2))
+    (xtr, ytr), (xte, yte) = train, test
+    mu, sd = ytr.mean(0), ytr.std(0)
+    opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    enc.train()
+    for _ in range(steps):
+        idx = torch.randint(0, len(xtr), (batch,), generator=gen)
+        loss = ((head(enc(xtr[idx])) - (ytr[idx] - mu) / sd) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    enc.eval()
+    with torch.no_grad():
+        pred = head(enc(xte)) * sd + mu
+    return float((pred - yte).norm(dim=-1).mean()) * 100  # cm
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--train", type=int, default=400, help="reset frames to train on (seeds 0..)")
+    ap.add_argument("--test", type=int, default=100, help="held-out reset frames (seeds 100000..)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"cube (x, y) from one reset frame: small CNN + spatial softmax from scratch, {args.steps} steps of "
+          f"{args.batch}, Adam 1e-3; {args.train} train / {args.test} held-out frames; torch threads {torch.get_num_threads()}")
+    print("| framing | held-out error (cm), per seed | mean | seconds |")
+    print("|---|---|---:|---:|")
+    for name, h, w, roi, crop in VARIANTS:
+        train = frames_and_targets(h, w, roi, args.train, 0)
+        test = frames_and_targets(h, w, roi, args.test, 100_000)
+        t0 = time.perf_counter()
+        errs = [probe(train, test, crop, args.steps, args.batch, s) for s in args.seeds]
+        print(f"| {name} | {' / '.join(f'{e:.2f}' for e in errs)} | {np.mean(errs):.2f} | "
+              f"{time.perf_counter() - t0:.0f} |", flush=True)
+    spread = train[1].std(0) * 100
+    print(f"(predicting the mean: about {float(spread.norm()):.1f} cm; the cube is 4 cm wide)")
+
+
+if __name__ == "__main__":
+    main()
