@@ -219,3 +219,22 @@ def test_region_of_interest_is_the_same_crop_in_generation_and_rollouts(tmp_path
         _ = ACTDataModule(str(out), gen_height=48, gen_width=64, generate=False, num_episodes=1).obs_spec
     with pytest.raises(ValueError, match=r"written with roi \[10, 20, 24, 32\], asked for \[0, 0, 24, 32\]"):
         generate_act_episodes("sim_transfer_cube", 2, out, ("top",), 48, 64, roi=[0, 0, 24, 32])
+
+
+def test_torch_can_load_triton_after_an_environment_renders():
+    """Loading triton (an optimiser's first step, torch.compile) after MuJoCo's EGL context exists used to end the
+    process with a segmentation fault; the env modules load it first."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    if importlib.util.find_spec("triton") is None:
+        pytest.skip("triton is not installed with this torch build: nothing can clash")
+    code = ("from mtil.envs.aloha import AlohaEnv\n"
+            "AlohaEnv('sim_transfer_cube', cameras=('top',), height=24, width=32).reset(seed=0)\n"
+            "import torch\n"
+            "p = torch.nn.Parameter(torch.zeros(1)); p.grad = torch.ones(1)\n"
+            "torch.optim.Adam([p]).step()\n"
+            "print('stepped', round(p.item(), 4))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "stepped -0.001" in out.stdout, out.stderr[-2000:]

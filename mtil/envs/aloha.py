@@ -17,17 +17,15 @@ dropped is not a success). In the sequential task the reward is the number of st
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
 
-# Headless rendering: EGL unless the user chose (MuJoCo reads this when it is first imported).
-os.environ.setdefault("MUJOCO_GL", "egl")
+from mtil.envs import aloha_sequential as seq, headless_rendering
 
-from mtil.envs import aloha_sequential as seq
+headless_rendering()  # before MuJoCo is imported (here: lazily, in AlohaEnv)
 
 TASKS = ("sim_transfer_cube", "sim_insertion", seq.TASK)
 EPISODE_LEN = 400  # ACT: 400 steps of DT = 0.02 s for both scripted tasks

@@ -14,14 +14,15 @@
 from __future__ import annotations
 
 import copy
-import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from mtil.envs import headless_rendering
+
+headless_rendering()  # before robosuite imports MuJoCo
 
 # Robomimic's rollout horizons (ph datasets; mh uses 500, Transport mh 1100)
 HORIZONS = {"Lift": 400, "PickPlaceCan": 400, "NutAssemblySquare": 400, "TwoArmTransport": 700, "ToolHang": 700}
