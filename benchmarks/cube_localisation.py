@@ -5,7 +5,12 @@ centimetre (the grasp's tolerance). This script trains the small CNN + spatial s
 (with a linear head) to regress the cube's (x, y) from reset frames of ``AlohaEnv``, for each way of framing the
 camera, and prints the held-out error. Same steps, batch, optimiser and seed for every variant.
 
+``--checkpoint CKPT --data_dir DIR`` instead probes a trained policy: its image encoder's spatial-softmax keypoints
+on the first frame of each episode in DIR (as evaluation crops them) against the cube's (x, y) stored in
+``env_state``: the best single keypoint's correlation and the leave-one-out error of a ridge regression.
+
     python benchmarks/cube_localisation.py --steps 400
+    python benchmarks/cube_localisation.py --checkpoint checkpoints/.../last.ckpt --data_dir data/act/sim_transfer_cube_roi96x128
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from torch import nn
 torch.optim.Adam([torch.zeros(1, requires_grad=True)]).step()
 
 from mtil.envs.aloha import AlohaEnv
-from mtil.nn.encoders import EncoderConfig, ImageEncoder
+from mtil.nn.encoders import EncoderConfig, ImageEncoder, normalize_frames
 
 # (name, render height, render width, region of interest (top, left, height, width) or None, random crop or None)
 VARIANTS = [
@@ -73,6 +78,33 @@ def probe(train, test, crop, steps: int, batch: int, seed: int) -> float:
     return float((pred - yte).norm(dim=-1).mean()) * 100  # cm
 
 
+def probe_checkpoint(checkpoint: str, data_dir: str, camera: str = "top", ridge: float = 0.01) -> None:
+    import h5py
+
+    from datamodules.episodes import list_episodes
+    from mtil.models import load_policy
+
+    enc = load_policy(checkpoint).eval().encoder.images[camera]
+    keypoints, xy = [], []
+    for path in list_episodes(data_dir):
+        with h5py.File(path, "r") as f:
+            frame = torch.from_numpy(f[f"observations/images/{camera}"][0:1]).permute(0, 3, 1, 2)
+            xy.append(f["observations/env_state"][0, :2])
+        with torch.no_grad():
+            keypoints.append(enc.pool(enc.backbone(normalize_frames(enc._crop(frame, random=False), enc.mean, enc.std)))[0])
+    k, y = torch.stack(keypoints).double().numpy(), np.stack(xy).astype(np.float64)
+    best = [max(abs(np.corrcoef(k[:, j], y[:, d])[0, 1]) for j in range(k.shape[1])) for d in range(2)]
+    z = np.c_[(k - k.mean(0)) / (k.std(0) + 1e-9), np.ones(len(k))]
+    errs = []
+    for i in range(len(z)):  # leave one episode out
+        keep = np.arange(len(z)) != i
+        w = np.linalg.solve(z[keep].T @ z[keep] + ridge * np.eye(z.shape[1]), z[keep].T @ y[keep])
+        errs.append(np.linalg.norm(z[i] @ w - y[i]))
+    print(f"{checkpoint}: {len(k)} episodes' first frames, {k.shape[1] // 2} keypoints")
+    print(f"best single keypoint |corr| with cube x, y: {best[0]:.3f}, {best[1]:.3f}; ridge ({ridge}) leave-one-out "
+          f"error {100 * np.mean(errs):.2f} cm (predicting the mean: {100 * np.linalg.norm(y - y.mean(0), axis=1).mean():.2f} cm)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=400)
@@ -81,9 +113,16 @@ def main() -> None:
     ap.add_argument("--test", type=int, default=100, help="held-out reset frames (seeds 100000..)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--checkpoint", help="probe this trained policy's keypoints instead (with --data_dir)")
+    ap.add_argument("--data_dir", help="ACT episodes with env_state, for --checkpoint")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.checkpoint:
+        if not args.data_dir:
+            ap.error("--checkpoint needs --data_dir")
+        probe_checkpoint(args.checkpoint, args.data_dir)
+        return
     print(f"cube (x, y) from one reset frame: small CNN + spatial softmax from scratch, {args.steps} steps of "
           f"{args.batch}, Adam 1e-3; {args.train} train / {args.test} held-out frames; torch threads {torch.get_num_threads()}")
     print("| framing | held-out error (cm), per seed | mean | seconds |")

@@ -190,6 +190,12 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                        clean_finish: bool = True) -> dict[str, Any]:
     """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically.
 
+    Progress is kept in ``.<name>.partial`` beside ``out`` (flushed after every attempt): a generation that was
+    interrupted (Ctrl-C, a killed job, a session that ended) continues from there when run again with the same
+    settings, with the same seeds, so its file equals an uninterrupted one's; other settings are refused, naming
+    the partial file; a partial that cannot be read (killed while writing) is set aside and the generation starts
+    over. ``out`` appears only when all is written (``os.replace``).
+
     ``action_noise`` > 0 collects them DART-style (Laskey et al. 2017): the executed action is the scripted one plus
     Gaussian noise of that standard deviation on the steered dimensions (``SCRIPTED_DIMS``, in the [-1, 1] action
     units), while ``actions`` keeps the scripted policy's own, corrective label; the perturbed states teach the
@@ -201,54 +207,58 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     from mtil.envs.robosuite_env import RobosuiteEnv
     from mtil.envs.robosuite_scripted import scripted_actions
 
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     env_args = default_env_args(task, images)
     keys = [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
-    env = RobosuiteEnv(env_args, keys)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    if action_noise < 0:
-        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    settings = json.dumps({"task": task, "images": images, "seed": seed, "action_noise": action_noise,
+                           "clean_finish": clean_finish, "env_args": env_args}, sort_keys=True)
+    partial = out.with_name(f".{out.name}.partial")
+    f = open_partial(partial, settings)
     stats = {"task": task, "written": 0, "attempts": 0, "failed_at": {}}  # failed attempts by the stage they missed
+    stats.update(json.loads(f.attrs.get("progress", "{}")))
+    if stats["written"]:
+        print(f"{partial}: continuing after {stats['written']} demonstrations ({stats['attempts']} attempts)")
+    env = RobosuiteEnv(env_args, keys)
     t0 = time.perf_counter()
     max_attempts = max_attempts or 2 * episodes + 10
+    data = f.require_group("data")
+    bar = tqdm(total=episodes, initial=stats["written"], desc=f"robomimic/{task}", unit="episode")
     try:
-        with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            bar = tqdm(total=episodes, desc=f"robomimic/{task}", unit="episode")
-            total = 0
-            while stats["written"] < episodes and stats["attempts"] < max_attempts:
-                s = seed + stats["attempts"]
-                stats["attempts"] += 1
-                obs, _ = env.reset(seed=s)
-                acts = scripted_actions(env.raw)
-                noise = np.random.default_rng([seed, s, 1])  # its own stream: the env seeds NumPy's global one
-                rec = {k: [] for k in keys}
-                nxt = {k: [] for k in keys}
-                states, actions, executed, rewards, success, finishing = [], [], [], [], False, False
-                for _ in range(env.horizon):
-                    states.append(env.sim.get_state().flatten())
-                    a = next(acts)
-                    run = a.copy()
-                    if action_noise and not (clean_finish and finishing):
-                        run[SCRIPTED_DIMS] = np.clip(a[SCRIPTED_DIMS] + noise.normal(0.0, action_noise, len(SCRIPTED_DIMS)), -1, 1)
-                    for k in keys:
-                        rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
-                    obs, r, term, trunc, info = env.step(run)
-                    for k in keys:
-                        nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
-                    actions.append(a)
-                    executed.append(run)
-                    before = info.get("stage_success", [False])[:-1]  # latched: the stages before success
-                    finishing = bool(before) and all(before)
-                    rewards.append(r)
-                    if term or trunc:
-                        success = info["success"]
-                        break
-                if not success:
-                    missed = failed_stage(task, info.get("stage_success", [False]))
-                    stats["failed_at"][missed] = stats["failed_at"].get(missed, 0) + 1
-                    continue
+        while stats["written"] < episodes and stats["attempts"] < max_attempts:
+            s = seed + stats["attempts"]
+            stats["attempts"] += 1
+            obs, _ = env.reset(seed=s)
+            acts = scripted_actions(env.raw)
+            noise = np.random.default_rng([seed, s, 1])  # its own stream: the env seeds NumPy's global one
+            rec = {k: [] for k in keys}
+            nxt = {k: [] for k in keys}
+            states, actions, executed, rewards, success, finishing = [], [], [], [], False, False
+            for _ in range(env.horizon):
+                states.append(env.sim.get_state().flatten())
+                a = next(acts)
+                run = a.copy()
+                if action_noise and not (clean_finish and finishing):
+                    run[SCRIPTED_DIMS] = np.clip(a[SCRIPTED_DIMS] + noise.normal(0.0, action_noise, len(SCRIPTED_DIMS)), -1, 1)
+                for k in keys:
+                    rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
+                obs, r, term, trunc, info = env.step(run)
+                for k in keys:
+                    nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
+                actions.append(a)
+                executed.append(run)
+                before = info.get("stage_success", [False])[:-1]  # latched: the stages before success
+                finishing = bool(before) and all(before)
+                rewards.append(r)
+                if term or trunc:
+                    success = info["success"]
+                    break
+            if not success:
+                missed = failed_stage(task, info.get("stage_success", [False]))
+                stats["failed_at"][missed] = stats["failed_at"].get(missed, 0) + 1
+            else:
                 g = data.create_group(f"demo_{stats['written']}")
                 g.attrs["num_samples"] = len(actions)
                 g.attrs["seed"] = s
@@ -263,27 +273,64 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                 for grp, src in (("obs", rec), ("next_obs", nxt)):
                     for k in keys:
                         g.create_dataset(f"{grp}/{k}", data=np.asarray(src[k]))
-                total += len(actions)
                 stats["written"] += 1
                 bar.update(1)
-            bar.close()
-            data.attrs["total"] = total
-            data.attrs["env_args"] = json.dumps(env_args)
-            data.attrs["action_noise"] = action_noise
-            data.attrs["action_noise_clean_finish"] = clean_finish
-            names = [f"demo_{i}" for i in range(stats["written"])]
-            n_val = max(int(round(len(names) * val_fraction)), 1) if len(names) > 1 else 0
-            rng = np.random.default_rng(seed)
-            val = sorted(rng.choice(len(names), n_val, replace=False).tolist()) if n_val else []
-            mask = f.create_group("mask")
-            mask.create_dataset("valid", data=np.array([names[i] for i in val], dtype="S"))
-            mask.create_dataset("train", data=np.array([n for i, n in enumerate(names) if i not in val], dtype="S"))
-        os.replace(tmp, out)
+            f.attrs["progress"] = json.dumps({k: stats[k] for k in ("written", "attempts", "failed_at")})
+            f.flush()
+        bar.close()
+        names = [f"demo_{i}" for i in range(stats["written"])]
+        data.attrs["total"] = sum(int(data[n].attrs["num_samples"]) for n in names)
+        data.attrs["env_args"] = json.dumps(env_args)
+        data.attrs["action_noise"] = action_noise
+        data.attrs["action_noise_clean_finish"] = clean_finish
+        n_val = max(int(round(len(names) * val_fraction)), 1) if len(names) > 1 else 0
+        rng = np.random.default_rng(seed)
+        val = sorted(rng.choice(len(names), n_val, replace=False).tolist()) if n_val else []
+        mask = f.require_group("mask")
+        for split, members in (("valid", [names[i] for i in val]), ("train", [n for i, n in enumerate(names) if i not in val])):
+            if split in mask:
+                del mask[split]
+            mask.create_dataset(split, data=np.array(members, dtype="S"))
+        for k in ("progress", "mtil_generation"):
+            del f.attrs[k]
+        f.close()
+        os.replace(partial, out)
+    except BaseException:
+        bar.close()
+        if f.id.valid:
+            f.close()
+            print(f"generation stopped after {stats['written']} of {episodes} demonstrations; {partial} keeps them: "
+                  f"run the same command again to continue", flush=True)
+        raise
     finally:
-        if tmp.exists():
-            tmp.unlink()
         env.close()
     stats["seconds"] = time.perf_counter() - t0
     stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)
     stats["seconds_per_attempt"] = stats["seconds"] / max(stats["attempts"], 1)
     return stats
+
+
+def open_partial(partial: Path, settings: str) -> h5py.File:
+    """The partial file of an interrupted generation with these ``settings`` (opened to continue), or a new one.
+    Another generation's partial is refused; one that cannot be read is moved aside (``.corrupt``)."""
+    if partial.exists():
+        try:
+            f = h5py.File(partial, "a")
+        except OSError as e:
+            aside = partial.with_name(partial.name + ".corrupt")
+            os.replace(partial, aside)
+            print(f"{partial}: cannot be read ({str(e).splitlines()[0]}); moved to {aside.name}, starting over")
+        else:
+            if f.attrs.get("mtil_generation") == settings:
+                # a demonstration being written when the process stopped is not in the progress: drop it
+                done = json.loads(f.attrs.get("progress", "{}")).get("written", 0)
+                for name in [n for n in f.get("data", {}) if int(n.split("_")[1]) >= done]:
+                    del f["data"][name]
+                return f
+            f.close()
+            raise ValueError(f"{partial}: an interrupted generation with other settings (task, images, seed, action "
+                             f"noise or robosuite version differ): run that one again to finish it, or delete the "
+                             f"file to start this one")
+    f = h5py.File(partial, "w")
+    f.attrs["mtil_generation"] = settings
+    return f

@@ -212,3 +212,42 @@ def test_square_expert_benchmark_at_its_defaults_is_the_scripted_expert():
     env.close()
     assert row["success"] == info["success"] and row["steps"] == steps
     assert 0.0 <= row["tilt_lift"] < 90.0 and 0.0 <= row["tilt_release"] < 90.0
+
+
+def test_an_interrupted_generation_continues_to_the_same_file(tmp_path, monkeypatch, capsys):
+    import mtil.envs.robosuite_scripted as scripted
+
+    whole = tmp_path / "whole.hdf5"
+    generate_robomimic("Lift", 2, whole)
+    real, calls = scripted.scripted_actions, []
+
+    def stop_on_second_attempt(raw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(raw)
+
+    out = tmp_path / "lift.hdf5"
+    monkeypatch.setattr(scripted, "scripted_actions", stop_on_second_attempt)
+    with pytest.raises(KeyboardInterrupt):
+        generate_robomimic("Lift", 2, out)
+    partial = tmp_path / ".lift.hdf5.partial"
+    assert not out.exists() and partial.exists()
+    assert "stopped after 1 of 2 demonstrations" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"\.lift\.hdf5\.partial: an interrupted generation with other settings"):
+        generate_robomimic("Lift", 2, out, seed=7)
+    monkeypatch.setattr(scripted, "scripted_actions", real)
+    stats = generate_robomimic("Lift", 2, out)
+    assert "continuing after 1 demonstrations" in capsys.readouterr().out
+    assert stats["written"] == 2 and out.exists() and not partial.exists()
+    with h5py.File(out, "r") as f, h5py.File(whole, "r") as g:
+        assert sorted(f["data"]) == sorted(g["data"]) == ["demo_0", "demo_1"]
+        for name in ("demo_0", "demo_1"):
+            np.testing.assert_array_equal(f[f"data/{name}/actions"][()], g[f"data/{name}/actions"][()])
+            np.testing.assert_array_equal(f[f"data/{name}/obs/object"][()], g[f"data/{name}/obs/object"][()])
+        assert f["data"].attrs["total"] == g["data"].attrs["total"]
+        assert list(f["mask/train"][()]) == list(g["mask/train"][()]) and "progress" not in f.attrs
+    # a partial left unreadable (killed while writing) is moved aside and the generation starts over
+    partial.write_bytes(b"not an hdf5 file")
+    assert generate_robomimic("Lift", 1, tmp_path / "lift.hdf5")["written"] == 1
+    assert (tmp_path / ".lift.hdf5.partial.corrupt").exists()
