@@ -4,8 +4,9 @@
 # in a whole 96x128 frame. A small CNN with spatial softmax from scratch, random crops to 88x120, bf16 autocast
 # (the fastest CPU setting in benchmarks/encoder_throughput.py), 100 epochs. Why the region: whole 96x128 frames
 # trained 120 epochs to 0% (RESULTS §12), and benchmarks/cube_localisation.py finds the cube to 0.2 cm in the
-# region and not at all (7.9 cm, the spread of its positions) in the whole frame. Generating the 50 episodes:
-# about 9 min. Result and time of this config: RESULTS §12.
+# region and not at all (7.9 cm, the spread of its positions) in the whole frame. Trained here (seed 100, 2
+# threads): 74% of 50 rollouts in 1 h 24 min, generation of the 50 episodes (~6 min) included; 3.85 GB peak
+# (RESULTS §12). Not yet the 90% the issue asks for.
 # python -m mtil fit --config conf/act_cpu.yaml
 base: act.yaml
 trainer:

@@ -1,5 +1,6 @@
-# conf/act_cpu.yaml on sim_insertion (peg into socket, both arms): the top camera at 96x128 with the cheap render
-# settings, the small CNN with spatial softmax, crops to 88x120, bf16 autocast. Not yet trained to a result
+# conf/act_cpu.yaml on sim_insertion (peg into socket, both arms): the 96x128 table region holding both spawn
+# boxes of a 240x320 top-camera render with the cheap settings, the small CNN with spatial softmax, crops to
+# 88x120, bf16 autocast. Not yet trained to a result
 # (issue vision-cpu); the low-dim twin (conf/act_insertion_lowdim.yaml) needed batch 4 and 400 epochs.
 # python -m mtil fit --config conf/act_insertion_cpu.yaml
 base: act_cpu.yaml
