@@ -22,37 +22,24 @@ import numpy as np
 import torch
 from torch import nn
 
-# torch's optimisers import triton (when installed) on their first step; importing it after MuJoCo has opened an
-# EGL context crashes the process, so it is imported first
-torch.optim.Adam([torch.zeros(1, requires_grad=True)]).step()
-
 from mtil.envs.aloha import AlohaEnv
-from mtil.nn.encoders import EncoderConfig, ImageEncoder, normalize_frames
+from mtil.nn.encoders import EncoderConfig, ImageEncoder
 
-# (name, render height, render width, region of interest (top, left, height, width) or None, random crop or None)
+# (name, render height, render width, region of interest [top, left, height, width] or None, random crop or None)
 VARIANTS = [
     ("96x128 full frame, random crop 88x120", 96, 128, None, [88, 120]),
     ("96x128 full frame, no crop", 96, 128, None, None),
-    ("96x128 table region of a 240x320 render, random crop 88x120", 240, 320, (92, 116, 96, 128), [88, 120]),
-    ("96x128 table region of a 240x320 render, no crop", 240, 320, (92, 116, 96, 128), None),
+    ("96x128 table region of a 240x320 render, random crop 88x120", 240, 320, [92, 116, 96, 128], [88, 120]),
+    ("96x128 table region of a 240x320 render, no crop", 240, 320, [92, 116, 96, 128], None),
 ]
 
 
-_ENVS: dict[tuple[int, int], AlohaEnv] = {}  # one per render size, kept alive (dropping a rendering env mid-run can crash EGL)
-
-
 def frames_and_targets(height: int, width: int, roi, n: int, seed0: int) -> tuple[torch.Tensor, torch.Tensor]:
-    if (height, width) not in _ENVS:
-        _ENVS[height, width] = AlohaEnv("sim_transfer_cube", cameras=("top",), height=height, width=width, fast_render=True)
-    env = _ENVS[height, width]
+    env = AlohaEnv("sim_transfer_cube", cameras=("top",), height=height, width=width, fast_render=True, roi=roi)
     frames, xy = [], []
     for s in range(seed0, seed0 + n):
         obs, _ = env.reset(seed=s)
-        im = obs["top"]
-        if roi is not None:
-            top, left, h, w = roi
-            im = im[:, top : top + h, left : left + w]
-        frames.append(im)
+        frames.append(obs["top"])
         xy.append(obs["env_state"][:2])
     return torch.from_numpy(np.stack(frames)), torch.from_numpy(np.stack(xy)).float()
 
@@ -90,8 +77,7 @@ def probe_checkpoint(checkpoint: str, data_dir: str, camera: str = "top", ridge:
         with h5py.File(path, "r") as f:
             frame = torch.from_numpy(f[f"observations/images/{camera}"][0:1]).permute(0, 3, 1, 2)
             xy.append(f["observations/env_state"][0, :2])
-        with torch.no_grad():
-            keypoints.append(enc.pool(enc.backbone(normalize_frames(enc._crop(frame, random=False), enc.mean, enc.std)))[0])
+        keypoints.append(enc.backbone_features(frame)[0])  # the spatial softmax's (x, y) pairs, evaluation's crop
     k, y = torch.stack(keypoints).double().numpy(), np.stack(xy).astype(np.float64)
     best = [max(abs(np.corrcoef(k[:, j], y[:, d])[0, 1]) for j in range(k.shape[1])) for d in range(2)]
     z = np.c_[(k - k.mean(0)) / (k.std(0) + 1e-9), np.ones(len(k))]

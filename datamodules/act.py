@@ -9,18 +9,16 @@ disabled, ``/observations/env_state``.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from collections.abc import Callable
 from functools import partial
 from typing import Any, Literal
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from datamodules.episodes import EpisodeDataModule, list_episodes
+from datamodules.episodes import EpisodeDataModule, episode_info, list_episodes
 from datamodules.generate import generate_act_episodes
 from mtil.batch import OBS
 
@@ -132,13 +130,11 @@ class ACTDataModule(EpisodeDataModule):
     def check_region(self) -> None:
         """The episodes' frames must be the region of the render that ``gen_roi`` asks for (rollouts render it)."""
         first = list_episodes(self.data_dir)[0]
-        with h5py.File(first, "r") as f:
-            stored = json.loads(f.attrs.get("mtil_info", "{}")).get("roi")
-        want = list(self.gen_roi) if self.gen_roi else None
-        if stored != want:
+        stored = episode_info(first).get("roi")
+        if stored != self.gen_roi:
             raise ValueError(f"{first}: its frames are {'region ' + str(stored) if stored else 'whole renders'}, but "
-                             f"data.gen_roi is {want}: set gen_roi to match, or point data_dir at episodes generated "
-                             f"with it")
+                             f"data.gen_roi is {self.gen_roi}: set gen_roi to match, or point data_dir at episodes "
+                             f"generated with it")
 
     def _have(self) -> int:
         return len(list_episodes(self.data_dir)) if self.data_dir.is_dir() else 0

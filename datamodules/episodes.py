@@ -44,6 +44,12 @@ def list_episodes(directory: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def episode_info(path: str | Path) -> dict[str, Any]:
+    """What ``write_episode`` recorded about how an episode was made (``mtil_info``); {} for ACT's own files."""
+    with h5py.File(path, "r") as f:
+        return json.loads(f.attrs.get("mtil_info", "{}"))
+
+
 def write_episode(
     path: str | Path,
     action: np.ndarray,

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from datamodules.episodes import episode_path, list_episodes, write_episode
+from datamodules.episodes import episode_info, episode_path, list_episodes, write_episode
 
 # per-step shapes of what ``generate_robomimic`` writes, so a config can be built before its file exists
 GENERATED_SHAPES = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,), "robot0_joint_pos": (7,),
@@ -98,10 +98,9 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     existing = list_episodes(out)
     next_seed = seed
     for p in existing:
-        with h5py.File(p, "r") as f:
-            info = json.loads(f.attrs.get("mtil_info", "{}"))
-        if info and info.get("roi") != (list(roi) if roi else None):
-            raise ValueError(f"{p}: written with roi {info.get('roi')}, asked for {list(roi) if roi else None}; "
+        info = episode_info(p)
+        if info and info.get("roi") != roi:
+            raise ValueError(f"{p}: written with roi {info.get('roi')}, asked for {roi}; "
                              f"continue with the same region or write to another directory")
         next_seed = max(next_seed, int(info.get("seed", -1)) + 1)
     todo = episodes - len(existing)
@@ -115,7 +114,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     raw = image_bytes(todo, TASK_LEN[task], cameras, stored_h, stored_w)
     free = shutil.disk_usage(out).free
     if cameras:
-        where = f"{stored_h}x{stored_w}" + (f" (region {list(roi)} of a {height}x{width} render)" if roi else "")
+        where = f"{stored_h}x{stored_w}" + (f" (region {roi} of a {height}x{width} render)" if roi else "")
         print(f"act/{task}: {todo} episodes x {TASK_LEN[task]} steps x {len(cameras)} camera(s) at {where}: "
               f"{gigabytes(raw)} of frames uncompressed, written {compression or 'uncompressed'}; {gigabytes(free)} free "
               f"in {out}", flush=True)
@@ -137,7 +136,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                 lowdim["env_state"] = demo.env_state
             write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
                           info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward,
-                                "fast_render": fast_render, **({"roi": list(roi)} if roi else {})},
+                                "fast_render": fast_render, **({"roi": roi} if roi else {})},
                           extra=None if demo.stage is None else {"stage": demo.stage})
             stats["final_success"] += int(demo.final_reward >= 4)
             stats["written"] += 1

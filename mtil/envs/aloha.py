@@ -23,7 +23,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from mtil.envs import aloha_sequential as seq, headless_rendering
+from mtil.envs import aloha_sequential as seq, headless_rendering, load_triton_before_egl
 
 headless_rendering()  # before MuJoCo is imported (here: lazily, in AlohaEnv)
 
@@ -45,14 +45,15 @@ def sample_object_poses(task: str, seed: int) -> np.ndarray:
     return np.concatenate(sample_insertion_pose(seed))
 
 
-def check_roi(roi: Sequence[int] | None, height: int, width: int) -> tuple[int, int, int, int] | None:
-    """``roi`` as (top, left, height, width) inside a ``height`` x ``width`` frame, or a ValueError naming it."""
+def check_roi(roi: Sequence[int] | None, height: int, width: int) -> list[int] | None:
+    """``roi`` as [top, left, height, width] inside a ``height`` x ``width`` frame (the form episodes record it
+    in), or a ValueError naming it."""
     if roi is None:
         return None
-    box = tuple(int(v) for v in roi)
+    box = [int(v) for v in roi]
     if len(box) != 4 or min(box) < 0 or min(box[2:]) < 1 or box[0] + box[2] > height or box[1] + box[3] > width:
         raise ValueError(f"roi {list(roi)} must be [top, left, height, width] inside the {height}x{width} frame")
-    return box  # type: ignore[return-value]
+    return box
 
 
 def fast_render_settings(physics: Any) -> None:
@@ -76,7 +77,7 @@ def _make_tasks():
     class _CameraMixin:
         cameras: Sequence[str] = ()
         height, width = 480, 640
-        roi: tuple[int, int, int, int] | None = None
+        roi: list[int] | None = None
         object_poses: np.ndarray | None = None
 
         def get_observation(self, physics):  # only what is asked for
@@ -174,6 +175,7 @@ class AlohaEnv(gym.Env):
         if task not in TASKS:
             raise ValueError(f"AlohaEnv: task must be one of {TASKS}, got {task!r}")
         roi = check_roi(roi, height, width)
+        load_triton_before_egl()
         from dm_control import mujoco
         from dm_control.rl import control
         from gym_aloha.constants import ASSETS_DIR, DT

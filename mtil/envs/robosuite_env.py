@@ -20,7 +20,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from mtil.envs import headless_rendering
+from mtil.envs import headless_rendering, load_triton_before_egl
 
 headless_rendering()  # before robosuite imports MuJoCo
 
@@ -87,6 +87,7 @@ class RobosuiteEnv(gym.Env):
 
     def __init__(self, env_args: Mapping[str, Any], obs_keys: Sequence[str], horizon: int | None = None,
                  render_mode: str | None = None) -> None:
+        load_triton_before_egl()
         import robosuite
 
         if "env_name" not in env_args:
