@@ -2,15 +2,15 @@
 # 240x320 with the cheap settings (no shadows or multisampling, in generation and rollouts alike) and the policy
 # sees its 96x128 table region around the cube's spawn box (data.gen_roi): the cube covers ~80 pixels there, 12
 # in a whole 96x128 frame. A small CNN with spatial softmax from scratch, random crops to 88x120, bf16 autocast
-# (the fastest CPU setting in benchmarks/encoder_throughput.py), 100 epochs. Why the region: whole 96x128 frames
-# trained 120 epochs to 0% (RESULTS §12), and benchmarks/cube_localisation.py finds the cube to 0.2 cm in the
-# region and not at all (7.9 cm, the spread of its positions) in the whole frame. Trained here (seed 100, 2
-# threads): 74% of 50 rollouts in 1 h 24 min, generation of the 50 episodes (~6 min) included; 3.85 GB peak
-# (RESULTS §12). Not yet the 90% the issue asks for.
+# (the fastest CPU setting in benchmarks/encoder_throughput.py), 140 epochs at lr 5e-4. Why the region: whole
+# 96x128 frames trained 120 epochs to 0% (RESULTS §12), and benchmarks/cube_localisation.py finds the cube to
+# 0.2 cm in the region and not at all (7.9 cm, the spread of its positions) in the whole frame. Trained here
+# (seed 100, 2 threads): 100% of 50 rollouts after 1 h 42 min of fit (+ ~6 min generating the 50 episodes);
+# 3.8 GB peak (RESULTS §12). 100 epochs at lr 3e-4 gave 74%.
 # python -m mtil fit --config conf/act_cpu.yaml
 base: act.yaml
 trainer:
-  max_epochs: 100
+  max_epochs: 140
   check_val_every_n_epoch: 10
   precision: bf16-mixed
   logger:
@@ -20,7 +20,7 @@ trainer:
   callbacks:
     - class_path: callbacks.rollout.RolloutCallback
       init_args:
-        every_n_epochs: 50
+        every_n_epochs: 70
         episodes: 10
 checkpoint:
   root_dir: checkpoints/act_sim_transfer_cube_cpu
@@ -48,5 +48,5 @@ model:
     frame_chunk: 512
     checkpointing: false
     lowdim_hidden: 128
-  lr: 3.0e-4
-  warmup_steps: 200
+  lr: 5.0e-4
+  warmup_steps: 100

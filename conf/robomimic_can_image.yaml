@@ -13,3 +13,4 @@ data:
   init_args:
     path: data/robomimic/can/image.hdf5
     generate_task: PickPlaceCan
+    generate_fast_render: true  # no shadows or reflections in generation and rollouts: cheaper frames on a CPU (RESULTS §12)

@@ -159,7 +159,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
 
 
 # ------------------------------------------------------------------------------------------------- Robomimic
-def default_env_args(task: str, images: bool) -> dict[str, Any]:
+def default_env_args(task: str, images: bool, fast_render: bool = False) -> dict[str, Any]:
     import robosuite
     from robosuite.controllers import load_composite_controller_config
 
@@ -170,7 +170,8 @@ def default_env_args(task: str, images: bool) -> dict[str, Any]:
     }
     if images:
         kwargs.update(camera_names=["agentview", "robot0_eye_in_hand"], camera_heights=84, camera_widths=84)
-    return {"env_name": task, "type": 1, "env_kwargs": kwargs, "env_version": robosuite.__version__}
+    args = {"env_name": task, "type": 1, "env_kwargs": kwargs, "env_version": robosuite.__version__}
+    return {**args, "fast_render": True} if fast_render else args
 
 
 def failed_stage(task: str, stage_success: Sequence[bool]) -> str:
@@ -186,7 +187,7 @@ SCRIPTED_DIMS = [0, 1, 2, 5]
 
 def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool = False, seed: int = 0,
                        val_fraction: float = 0.1, max_attempts: int | None = None, action_noise: float = 0.0,
-                       clean_finish: bool = True) -> dict[str, Any]:
+                       clean_finish: bool = True, fast_render: bool = False) -> dict[str, Any]:
     """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically.
 
     Progress is kept in ``.<name>.partial`` beside ``out`` (flushed after every attempt): a generation that was
@@ -202,6 +203,9 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     ``clean_finish`` the noise stops once the task's last stage before success is reached (Square: the nut over the
     peg), so the final placement is demonstrated unperturbed (on Square it made no measured difference to the
     learned policy: RESULTS.md §15b, S4 and S6).
+
+    ``fast_render`` renders the camera frames without shadows and reflections (``env_args["fast_render"]``, which
+    rollouts from the file then follow): a step with both cameras 2.2× cheaper on a CPU (RESULTS.md §12).
     """
     from mtil.envs.robosuite_env import RobosuiteEnv
     from mtil.envs.robosuite_scripted import scripted_actions
@@ -210,7 +214,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    env_args = default_env_args(task, images)
+    env_args = default_env_args(task, images, fast_render)
     keys = [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
     settings = json.dumps({"task": task, "images": images, "seed": seed, "action_noise": action_noise,
                            "clean_finish": clean_finish, "env_args": env_args}, sort_keys=True)

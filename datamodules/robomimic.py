@@ -29,6 +29,8 @@ class RobomimicDataModule(TrajectoryDataModule):
             (``Lift``, ``PickPlaceCan`` or ``NutAssemblySquare``).
         generate_action_noise: DART-style noise on the executed actions of that generation (see
             ``datamodules.generate.generate_robomimic``).
+        generate_fast_render: that generation's camera frames without shadows and reflections (kept in the
+            file's ``env_args``, which rollouts follow).
         horizon: rollout step limit (None: Robomimic's for the task).
         bucket: group demos of similar length into batches (less padding).
         augment_noise: training-time observation noise (see ``TrajectoryDataModule``).
@@ -51,6 +53,7 @@ class RobomimicDataModule(TrajectoryDataModule):
         bucket: bool = True,
         augment_noise: float = 0.0,
         generate_action_noise: float = 0.0,
+        generate_fast_render: bool = False,
     ) -> None:
         super().__init__(list(obs_keys or LOWDIM_KEYS), None, batch_size, val_fraction, split_seed, num_workers, bucket,
                          augment_noise)
@@ -60,6 +63,7 @@ class RobomimicDataModule(TrajectoryDataModule):
         self.generate_task, self.generate_episodes, self.generate_images = generate_task, generate_episodes, generate_images
         self.horizon = horizon
         self.generate_action_noise = generate_action_noise
+        self.generate_fast_render = generate_fast_render
 
     def describe_source(self) -> str:
         return str(self.path)
@@ -70,7 +74,7 @@ class RobomimicDataModule(TrajectoryDataModule):
     def generate(self) -> None:
         print(f"{self.path} does not exist: generating {self.generate_episodes} scripted {self.generate_task} demonstrations ...")
         generate_robomimic(self.generate_task, self.generate_episodes, self.path, images=self.generate_images,
-                           action_noise=self.generate_action_noise)
+                           action_noise=self.generate_action_noise, fast_render=self.generate_fast_render)
 
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         """From the file, or, before generation, from the generator."""
@@ -83,7 +87,7 @@ class RobomimicDataModule(TrajectoryDataModule):
     @property
     def env_args(self) -> dict[str, Any]:
         if not self.path.exists() and self.generate_task:
-            return default_env_args(self.generate_task, bool(self.cameras))
+            return default_env_args(self.generate_task, bool(self.cameras), self.generate_fast_render)
         return read_env_args(self.path)
 
     def trajectory_ids(self) -> list[str]:

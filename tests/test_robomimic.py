@@ -60,6 +60,42 @@ def test_upright_camera_observation(tmp_path):
     env.close()
 
 
+def test_fast_render_leaves_out_shadows_and_reflections_in_every_frame(tmp_path):
+    import mujoco
+
+    from mtil.envs.robosuite_env import RobosuiteEnv
+
+    args = {"env_name": "Lift", "env_kwargs": {"robots": ["Panda"]}}
+    full, fast = RobosuiteEnv(args, ["agentview_image"]), RobosuiteEnv({**args, "fast_render": True}, ["agentview_image"])
+    off = [mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION]
+    for seed in (0, 1):  # robosuite makes a new render context at each (hard) reset
+        a, _ = full.reset(seed=seed)
+        b, _ = fast.reset(seed=seed)
+        assert [fast.sim._render_context_offscreen.scn.flags[f] for f in off] == [0, 0]
+        assert [full.sim._render_context_offscreen.scn.flags[f] for f in off] == [1, 1]
+        assert np.allclose(full.sim.get_state().flatten(), fast.sim.get_state().flatten())  # the same scene ...
+        assert not np.array_equal(a["agentview_image"], b["agentview_image"])  # ... rendered otherwise
+        # the first frame of an episode is rendered as the later ones are
+        again = fast.raw._get_observations(force_update=True)["agentview_image"][::-1].transpose(2, 0, 1)
+        assert np.array_equal(b["agentview_image"], again)
+    full.close()
+    fast.close()
+
+
+def test_generation_with_fast_render_keeps_it_for_rollouts(tmp_path):
+    out = tmp_path / "lift.hdf5"
+    generate_robomimic("Lift", 1, out, images=True, fast_render=True)
+    with h5py.File(out, "r") as f:
+        assert json.loads(f["data"].attrs["env_args"])["fast_render"] is True
+    dm = RobomimicDataModule(str(out), obs_keys=["robot0_eef_pos", "agentview_image"])
+    env = dm.env_factory()()
+    assert env.fast_render
+    env.close()
+    planned = RobomimicDataModule(str(tmp_path / "new.hdf5"), obs_keys=["robot0_eef_pos", "agentview_image"],
+                                  generate_task="Lift", generate_fast_render=True)
+    assert planned.env_args["fast_render"] is True  # what the generation will write
+
+
 def test_generate_one_lift_episode(tmp_path):
     out = tmp_path / "lift.hdf5"
     stats = generate_robomimic("Lift", 1, out)

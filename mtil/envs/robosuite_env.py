@@ -9,6 +9,10 @@
 - ``info["success"]`` is the task's own ``_check_success()``; an episode ends at success, as in Robomimic.
 - ``info["stage_success"]``: the task's stages reached so far (``STAGES``), the last one the success, so a failed
   rollout says where it failed (Square: grasped the nut, lifted it, held it over the peg, success).
+- ``env_args["fast_render"]`` (MTIL's own key, beside ``env_kwargs``; Robomimic's loaders ignore it): camera
+  frames without shadows and reflections, the costly passes of MuJoCo's renderer on a CPU (its 4096² shadow
+  map and the mirrored scene of the reflective table). Generation records it in the file's ``env_args``, so
+  rollouts render as the demonstrations were.
 """
 
 from __future__ import annotations
@@ -81,6 +85,8 @@ class RobosuiteEnv(gym.Env):
         obs_keys: the observation keys to return (``robot0_eef_pos``, ``object``, ``agentview_image``, ...).
         horizon: step limit (default: Robomimic's for the task).
         render_mode: ``rgb_array`` makes ``render()`` return an upright ``agentview`` frame.
+
+    ``env_args["fast_render"]``: frames without shadows and reflections (see the module's notes).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -94,6 +100,7 @@ class RobosuiteEnv(gym.Env):
             raise ValueError(f"env_args has no 'env_name' (keys: {sorted(env_args)})")
         self.env_name = env_args["env_name"]
         self.obs_keys, self.render_mode = list(obs_keys), render_mode
+        self.fast_render = bool(env_args.get("fast_render", False))
         self.horizon = horizon or HORIZONS.get(self.env_name, 500)
         self._env = robosuite.make(self.env_name, **make_robosuite_kwargs(env_args, obs_keys, render_mode is not None))
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self._env.action_dim,), np.float32)
@@ -122,6 +129,8 @@ class RobosuiteEnv(gym.Env):
         if seed is not None:
             np.random.seed(seed % 2**32)
         raw = self._env.reset()
+        if self._cheap_render() and image_keys(self.obs_keys):
+            raw = self._env._get_observations(force_update=True)  # the first frame again, rendered as the rest
         self.t = 0
         self._reached: list[bool] = []
         if self.env_name in STAGES:
@@ -131,6 +140,20 @@ class RobosuiteEnv(gym.Env):
             self._z0 = float(self.sim.data.body_xpos[self._body][2])
             self._reached = [False] * len(names)
         return self._format(raw), {"success": False}
+
+    def _cheap_render(self) -> bool:
+        """With ``fast_render``, shadows and reflections off in the offscreen context (robosuite makes a new one at
+        each hard reset); True when that changed a setting."""
+        import mujoco
+
+        ctx = self.sim._render_context_offscreen
+        if not self.fast_render or ctx is None:
+            return False
+        flags = [mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION]
+        changed = any(ctx.scn.flags[f] for f in flags)
+        for f in flags:
+            ctx.scn.flags[f] = 0
+        return changed
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         raw, reward, _, _ = self._env.step(np.asarray(action, np.float64))

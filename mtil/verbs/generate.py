@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "the scripted (corrective) action recorded as the label")
     rm.add_argument("--noisy_finish", action="store_true",
                     help="keep the noise on after the last stage before success (default: the final placement is clean)")
+    rm.add_argument("--fast_render", action="store_true",
+                    help="camera frames without shadows and reflections (a step 2.2x cheaper on a CPU here); kept in "
+                         "the file's env_args, so rollouts from it render the same")
     return p
 
 
@@ -64,7 +67,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         from datamodules.generate import generate_robomimic
 
         stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed,
-                                   action_noise=args.action_noise, clean_finish=not args.noisy_finish)
+                                   action_noise=args.action_noise, clean_finish=not args.noisy_finish,
+                                   fast_render=args.fast_render)
         print(json.dumps(stats, indent=1))
         return stats
     raise SystemExit(f"unknown benchmark {args.benchmark!r}")
