@@ -19,12 +19,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from datamodules.generate import ROBOMIMIC_LOWDIM, default_env_args  # noqa: E402
+from datamodules.generate import default_env_args, generated_keys  # noqa: E402
 from mtil.envs.robosuite_env import RobosuiteEnv  # noqa: E402
 from mtil.envs.robosuite_scripted import scripted_actions  # noqa: E402
-
-KEYS = [*ROBOMIMIC_LOWDIM, "agentview_image", "robot0_eye_in_hand_image"]
-
 
 def one_round(env: RobosuiteEnv, seed: int, steps: int) -> tuple[float, float, np.ndarray]:
     """Seconds per step (physics + cameras), seconds per agentview frame, and the first frame."""
@@ -48,7 +45,7 @@ def main() -> None:
     print("| task | rendering | ms per step (physics + 2 cameras) | ms per 84x84 frame | frame difference |")
     print("|---|---|---:|---:|---:|")
     for task in args.tasks:
-        envs = {name: RobosuiteEnv(default_env_args(task, True, fast), KEYS)
+        envs = {name: RobosuiteEnv(default_env_args(task, True, fast), generated_keys(True))
                 for name, fast in (("full", False), ("fast_render", True))}
         steps: dict[str, list[float]] = {k: [] for k in envs}
         frames: dict[str, list[float]] = {k: [] for k in envs}

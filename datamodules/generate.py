@@ -174,6 +174,11 @@ def default_env_args(task: str, images: bool, fast_render: bool = False) -> dict
     return {**args, "fast_render": True} if fast_render else args
 
 
+def generated_keys(images: bool) -> list[str]:
+    """The observation keys ``generate_robomimic`` writes (the cameras of ``default_env_args`` with ``images``)."""
+    return [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
+
+
 def failed_stage(task: str, stage_success: Sequence[bool]) -> str:
     """The name of the first stage a failed episode did not reach (``STAGES`` of the robosuite wrapper)."""
     from mtil.envs.robosuite_env import STAGES
@@ -215,7 +220,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     env_args = default_env_args(task, images, fast_render)
-    keys = [*ROBOMIMIC_LOWDIM, "robot0_joint_pos"] + (["agentview_image", "robot0_eye_in_hand_image"] if images else [])
+    keys = generated_keys(images)
     settings = json.dumps({"task": task, "images": images, "seed": seed, "action_noise": action_noise,
                            "clean_finish": clean_finish, "env_args": env_args}, sort_keys=True)
     partial = out.with_name(f".{out.name}.partial")

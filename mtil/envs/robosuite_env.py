@@ -10,8 +10,8 @@
 - ``info["stage_success"]``: the task's stages reached so far (``STAGES``), the last one the success, so a failed
   rollout says where it failed (Square: grasped the nut, lifted it, held it over the peg, success).
 - ``env_args["fast_render"]`` (MTIL's own key, beside ``env_kwargs``; Robomimic's loaders ignore it): camera
-  frames without shadows and reflections, the costly passes of MuJoCo's renderer on a CPU (its 4096² shadow
-  map and the mirrored scene of the reflective table). Generation records it in the file's ``env_args``, so
+  frames without shadows and reflections, the costly passes of MuJoCo's renderer on a CPU (the tasks' 4096²
+  shadow map, and the scene drawn again mirrored in the reflective floor). Generation records it in the file's ``env_args``, so
   rollouts render as the demonstrations were.
 """
 
@@ -144,11 +144,11 @@ class RobosuiteEnv(gym.Env):
     def _cheap_render(self) -> bool:
         """With ``fast_render``, shadows and reflections off in the offscreen context (robosuite makes a new one at
         each hard reset); True when that changed a setting."""
-        import mujoco
-
         ctx = self.sim._render_context_offscreen
         if not self.fast_render or ctx is None:
             return False
+        import mujoco
+
         flags = [mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION]
         changed = any(ctx.scn.flags[f] for f in flags)
         for f in flags:
