@@ -10,7 +10,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -190,9 +190,98 @@ def failed_stage(task: str, stage_success: Sequence[bool]) -> str:
 SCRIPTED_DIMS = [0, 1, 2, 5]
 
 
+# With worker processes, each makes its env once and is replaced after this many attempts: a process that
+# resets robosuite hundreds of times ages (over 155 Can demonstrations with images, each took 2x longer by the
+# end and the process grew 2.4 -> 5.6 GB: RESULTS.md §12); a fresh one starts clean.
+ATTEMPTS_PER_WORKER = 40
+_worker: dict[str, Any] = {}
+
+
+def scripted_attempt(env: Any, s: int, seed: int, keys: Sequence[str], action_noise: float,
+                     clean_finish: bool) -> dict[str, Any]:
+    """One scripted episode of ``env`` (a ``RobosuiteEnv``) from episode seed ``s``: ``success``, and either what
+    a demonstration stores (``actions``, ``executed``, ``states``, ``rewards``, ``obs``, ``next_obs``) or the
+    stage it ``missed``. ``seed`` is the generation's (with ``s``, it seeds the action noise)."""
+    from mtil.envs.robosuite_scripted import scripted_actions
+
+    obs, _ = env.reset(seed=s)
+    acts = scripted_actions(env.raw)
+    noise = np.random.default_rng([seed, s, 1])  # its own stream: the env seeds NumPy's global one
+    rec: dict[str, list] = {k: [] for k in keys}
+    nxt: dict[str, list] = {k: [] for k in keys}
+    states, actions, executed, rewards, success, finishing, info = [], [], [], [], False, False, {}
+    for _ in range(env.horizon):
+        states.append(env.sim.get_state().flatten())
+        a = next(acts)
+        run = a.copy()
+        if action_noise and not (clean_finish and finishing):
+            run[SCRIPTED_DIMS] = np.clip(a[SCRIPTED_DIMS] + noise.normal(0.0, action_noise, len(SCRIPTED_DIMS)), -1, 1)
+        for k in keys:
+            rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
+        obs, r, term, trunc, info = env.step(run)
+        for k in keys:
+            nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
+        actions.append(a)
+        executed.append(run)
+        before = info.get("stage_success", [False])[:-1]  # latched: the stages before success
+        finishing = bool(before) and all(before)
+        rewards.append(r)
+        if term or trunc:
+            success = info["success"]
+            break
+    if not success:
+        return {"seed": s, "success": False, "missed": failed_stage(env.env_name, info.get("stage_success", [False]))}
+    return {"seed": s, "success": True, "actions": np.asarray(actions, np.float64),
+            "executed": np.asarray(executed, np.float64), "states": np.asarray(states), "rewards": np.asarray(rewards),
+            "obs": {k: np.asarray(v) for k, v in rec.items()}, "next_obs": {k: np.asarray(v) for k, v in nxt.items()}}
+
+
+def _worker_start(env_args: Mapping[str, Any], keys: Sequence[str]) -> None:
+    import signal
+
+    from mtil.envs.robosuite_env import RobosuiteEnv
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it keeps the partial file
+    _worker["env"] = RobosuiteEnv(env_args, keys)
+
+
+def _worker_attempt(job: tuple) -> dict[str, Any]:
+    return scripted_attempt(_worker["env"], *job)
+
+
+def scripted_attempts(env_args: Mapping[str, Any], keys: Sequence[str], seeds: Sequence[int], seed: int,
+                      action_noise: float, clean_finish: bool, workers: int = 1) -> Iterator[dict[str, Any]]:
+    """``scripted_attempt`` for each of ``seeds``, in order: in this process, or in ``workers`` processes
+    (replaced by fresh ones after ``ATTEMPTS_PER_WORKER`` attempts each). The results are the same either way;
+    closing the iterator ends the workers, and the attempts they were in."""
+    if workers <= 1:
+        from mtil.envs.robosuite_env import RobosuiteEnv
+
+        env = RobosuiteEnv(env_args, keys)
+        try:
+            for s in seeds:
+                yield scripted_attempt(env, s, seed, keys, action_noise, clean_finish)
+        finally:
+            env.close()
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    per_round = workers * ATTEMPTS_PER_WORKER  # fresh processes for each round (not max_tasks_per_child: with a
+    for start in range(0, len(seeds), per_round):  # backlog it deadlocks on Python 3.11-3.13, cpython#115634)
+        pool = ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"), _worker_start, (env_args, list(keys)))
+        try:
+            jobs = [(s, seed, list(keys), action_noise, clean_finish) for s in seeds[start:start + per_round]]
+            yield from pool.map(_worker_attempt, jobs)
+        finally:  # attempts still running are not needed (enough demonstrations, or stopped): end them now
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
 def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool = False, seed: int = 0,
                        val_fraction: float = 0.1, max_attempts: int | None = None, action_noise: float = 0.0,
-                       clean_finish: bool = True, fast_render: bool = False) -> dict[str, Any]:
+                       clean_finish: bool = True, fast_render: bool = False, workers: int = 1) -> dict[str, Any]:
     """Scripted demonstrations in the Robomimic layout, successful episodes only, written atomically.
 
     Progress is kept in ``.<name>.partial`` beside ``out`` (flushed after every attempt): a generation that was
@@ -211,12 +300,14 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
 
     ``fast_render`` renders the camera frames without shadows and reflections (``env_args["fast_render"]``, which
     rollouts from the file then follow): a step with both cameras 2.2× cheaper on a CPU (RESULTS.md §12).
-    """
-    from mtil.envs.robosuite_env import RobosuiteEnv
-    from mtil.envs.robosuite_scripted import scripted_actions
 
+    ``workers`` > 1 runs the attempts in that many processes (``scripted_attempts``); the file is the same as
+    with one, demonstration for demonstration.
+    """
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     env_args = default_env_args(task, images, fast_render)
@@ -229,62 +320,38 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
     stats.update(json.loads(f.attrs.get("progress", "{}")))
     if stats["written"]:
         print(f"{partial}: continuing after {stats['written']} demonstrations ({stats['attempts']} attempts)")
-    env = RobosuiteEnv(env_args, keys)
     t0 = time.perf_counter()
     max_attempts = max_attempts or 2 * episodes + 10
     data = f.require_group("data")
     bar = tqdm(total=episodes, initial=stats["written"], desc=f"robomimic/{task}", unit="episode")
+    seeds = range(seed + stats["attempts"], seed + max_attempts) if stats["written"] < episodes else range(0)
+    results = scripted_attempts(env_args, keys, seeds, seed, action_noise, clean_finish, workers)
     try:
-        while stats["written"] < episodes and stats["attempts"] < max_attempts:
-            s = seed + stats["attempts"]
+        for res in results:
             stats["attempts"] += 1
-            obs, _ = env.reset(seed=s)
-            acts = scripted_actions(env.raw)
-            noise = np.random.default_rng([seed, s, 1])  # its own stream: the env seeds NumPy's global one
-            rec = {k: [] for k in keys}
-            nxt = {k: [] for k in keys}
-            states, actions, executed, rewards, success, finishing = [], [], [], [], False, False
-            for _ in range(env.horizon):
-                states.append(env.sim.get_state().flatten())
-                a = next(acts)
-                run = a.copy()
-                if action_noise and not (clean_finish and finishing):
-                    run[SCRIPTED_DIMS] = np.clip(a[SCRIPTED_DIMS] + noise.normal(0.0, action_noise, len(SCRIPTED_DIMS)), -1, 1)
-                for k in keys:
-                    rec[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
-                obs, r, term, trunc, info = env.step(run)
-                for k in keys:
-                    nxt[k].append(obs[k].transpose(1, 2, 0) if k.endswith("_image") else obs[k])
-                actions.append(a)
-                executed.append(run)
-                before = info.get("stage_success", [False])[:-1]  # latched: the stages before success
-                finishing = bool(before) and all(before)
-                rewards.append(r)
-                if term or trunc:
-                    success = info["success"]
-                    break
-            if not success:
-                missed = failed_stage(task, info.get("stage_success", [False]))
-                stats["failed_at"][missed] = stats["failed_at"].get(missed, 0) + 1
+            if not res["success"]:
+                stats["failed_at"][res["missed"]] = stats["failed_at"].get(res["missed"], 0) + 1
             else:
                 g = data.create_group(f"demo_{stats['written']}")
-                g.attrs["num_samples"] = len(actions)
-                g.attrs["seed"] = s
-                g.create_dataset("actions", data=np.asarray(actions, np.float64))
+                g.attrs["num_samples"] = len(res["actions"])
+                g.attrs["seed"] = res["seed"]
+                g.create_dataset("actions", data=res["actions"])
                 if action_noise:
-                    g.create_dataset("executed_actions", data=np.asarray(executed, np.float64))
-                g.create_dataset("states", data=np.asarray(states))
-                g.create_dataset("rewards", data=np.asarray(rewards))
-                dones = np.zeros(len(actions), np.int64)
+                    g.create_dataset("executed_actions", data=res["executed"])
+                for k in ("states", "rewards"):
+                    g.create_dataset(k, data=res[k])
+                dones = np.zeros(len(res["actions"]), np.int64)
                 dones[-1] = 1
                 g.create_dataset("dones", data=dones)
-                for grp, src in (("obs", rec), ("next_obs", nxt)):
+                for grp in ("obs", "next_obs"):
                     for k in keys:
-                        g.create_dataset(f"{grp}/{k}", data=np.asarray(src[k]))
+                        g.create_dataset(f"{grp}/{k}", data=res[grp][k])
                 stats["written"] += 1
                 bar.update(1)
             f.attrs["progress"] = json.dumps({k: stats[k] for k in ("written", "attempts", "failed_at")})
             f.flush()
+            if stats["written"] >= episodes:
+                break
         bar.close()
         names = [f"demo_{i}" for i in range(stats["written"])]
         data.attrs["total"] = sum(int(data[n].attrs["num_samples"]) for n in names)
@@ -311,7 +378,7 @@ def generate_robomimic(task: str, episodes: int, out: str | Path, images: bool =
                   f"run the same command again to continue", flush=True)
         raise
     finally:
-        env.close()
+        results.close()  # stops the workers
     stats["seconds"] = time.perf_counter() - t0
     stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)
     stats["seconds_per_attempt"] = stats["seconds"] / max(stats["attempts"], 1)

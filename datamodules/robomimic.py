@@ -31,6 +31,7 @@ class RobomimicDataModule(TrajectoryDataModule):
             ``datamodules.generate.generate_robomimic``).
         generate_fast_render: that generation's camera frames without shadows and reflections (kept in the
             file's ``env_args``, which rollouts follow).
+        generate_workers: processes that generation simulates in (the same file as with one).
         horizon: rollout step limit (None: Robomimic's for the task).
         bucket: group demos of similar length into batches (less padding).
         augment_noise: training-time observation noise (see ``TrajectoryDataModule``).
@@ -54,6 +55,7 @@ class RobomimicDataModule(TrajectoryDataModule):
         augment_noise: float = 0.0,
         generate_action_noise: float = 0.0,
         generate_fast_render: bool = False,
+        generate_workers: int = 1,
     ) -> None:
         super().__init__(list(obs_keys or LOWDIM_KEYS), None, batch_size, val_fraction, split_seed, num_workers, bucket,
                          augment_noise)
@@ -63,7 +65,7 @@ class RobomimicDataModule(TrajectoryDataModule):
         self.generate_task, self.generate_episodes, self.generate_images = generate_task, generate_episodes, generate_images
         self.horizon = horizon
         self.generate_action_noise = generate_action_noise
-        self.generate_fast_render = generate_fast_render
+        self.generate_fast_render, self.generate_workers = generate_fast_render, generate_workers
 
     def describe_source(self) -> str:
         return str(self.path)
@@ -74,7 +76,8 @@ class RobomimicDataModule(TrajectoryDataModule):
     def generate(self) -> None:
         print(f"{self.path} does not exist: generating {self.generate_episodes} scripted {self.generate_task} demonstrations ...")
         generate_robomimic(self.generate_task, self.generate_episodes, self.path, images=self.generate_images,
-                           action_noise=self.generate_action_noise, fast_render=self.generate_fast_render)
+                           action_noise=self.generate_action_noise, fast_render=self.generate_fast_render,
+                           workers=self.generate_workers)
 
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         """From the file, or, before generation, from the generator."""

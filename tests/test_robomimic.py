@@ -287,3 +287,27 @@ def test_an_interrupted_generation_continues_to_the_same_file(tmp_path, monkeypa
     partial.write_bytes(b"not an hdf5 file")
     assert generate_robomimic("Lift", 1, tmp_path / "lift.hdf5")["written"] == 1
     assert (tmp_path / ".lift.hdf5.partial.corrupt").exists()
+
+
+def test_generation_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch):
+    """Two workers, replaced by fresh processes after every attempt (two rounds), stopped early in the second:
+    demonstration for demonstration, frames included, the file of a generation in this process."""
+    import multiprocessing
+
+    import datamodules.generate as gen
+
+    one, two = tmp_path / "one.hdf5", tmp_path / "two.hdf5"
+    gen.generate_robomimic("Lift", 3, one, images=True, fast_render=True)
+    monkeypatch.setattr(gen, "ATTEMPTS_PER_WORKER", 1)
+    stats = gen.generate_robomimic("Lift", 3, two, images=True, fast_render=True, workers=2)
+    assert stats["written"] == 3 and stats["attempts"] == 3 and not multiprocessing.active_children()
+    with h5py.File(one, "r") as f, h5py.File(two, "r") as g:
+        assert sorted(f["data"]) == sorted(g["data"]) == ["demo_0", "demo_1", "demo_2"]
+        for name in f["data"]:
+            for key in ("actions", "states", "rewards", "obs/agentview_image", "next_obs/robot0_eye_in_hand_image",
+                        "obs/object"):
+                np.testing.assert_array_equal(f[f"data/{name}/{key}"][()], g[f"data/{name}/{key}"][()], err_msg=f"{name}/{key}")
+        assert f["data"].attrs["env_args"] == g["data"].attrs["env_args"]
+        assert list(f["mask/train"][()]) == list(g["mask/train"][()])
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        gen.generate_robomimic("Lift", 1, tmp_path / "bad.hdf5", workers=0)

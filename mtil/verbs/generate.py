@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     rm.add_argument("--fast_render", action="store_true",
                     help="camera frames without shadows and reflections (a step 2.2x cheaper on a CPU here); kept in "
                          "the file's env_args, so rollouts from it render the same")
+    rm.add_argument("--workers", type=int, default=1,
+                    help="simulate the attempts in this many processes (the same file as with one)")
     return p
 
 
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
         stats = generate_robomimic(args.task, args.episodes, args.out, images=args.images, seed=args.seed,
                                    action_noise=args.action_noise, clean_finish=not args.noisy_finish,
-                                   fast_render=args.fast_render)
+                                   fast_render=args.fast_render, workers=args.workers)
         print(json.dumps(stats, indent=1))
         return stats
     raise SystemExit(f"unknown benchmark {args.benchmark!r}")
