@@ -242,11 +242,11 @@ def _worker_start(env_args: Mapping[str, Any], keys: Sequence[str]) -> None:
     from mtil.envs.robosuite_env import RobosuiteEnv
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it keeps the partial file
-    _worker["env"] = RobosuiteEnv(env_args, keys)
+    _worker.update(env=RobosuiteEnv(env_args, keys), keys=keys)
 
 
-def _worker_attempt(job: tuple) -> dict[str, Any]:
-    return scripted_attempt(_worker["env"], *job)
+def _worker_attempt(s: int, seed: int, action_noise: float, clean_finish: bool) -> dict[str, Any]:
+    return scripted_attempt(_worker["env"], s, seed, _worker["keys"], action_noise, clean_finish)
 
 
 def scripted_attempts(env_args: Mapping[str, Any], keys: Sequence[str], seeds: Sequence[int], seed: int,
@@ -266,13 +266,14 @@ def scripted_attempts(env_args: Mapping[str, Any], keys: Sequence[str], seeds: S
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
 
+    attempt = partial(_worker_attempt, seed=seed, action_noise=action_noise, clean_finish=clean_finish)
     per_round = workers * ATTEMPTS_PER_WORKER  # fresh processes for each round (not max_tasks_per_child: with a
     for start in range(0, len(seeds), per_round):  # backlog it deadlocks on Python 3.11-3.13, cpython#115634)
         pool = ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"), _worker_start, (env_args, list(keys)))
         try:
-            jobs = [(s, seed, list(keys), action_noise, clean_finish) for s in seeds[start:start + per_round]]
-            yield from pool.map(_worker_attempt, jobs)
+            yield from pool.map(attempt, seeds[start:start + per_round])
         finally:  # attempts still running are not needed (enough demonstrations, or stopped): end them now
             for proc in list((getattr(pool, "_processes", None) or {}).values()):
                 proc.terminate()
