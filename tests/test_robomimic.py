@@ -292,15 +292,25 @@ def test_an_interrupted_generation_continues_to_the_same_file(tmp_path, monkeypa
 def test_generation_in_worker_processes_writes_the_same_file(tmp_path, monkeypatch):
     """Two workers, replaced by fresh processes after every attempt (two rounds), stopped early in the second:
     demonstration for demonstration, frames included, the file of a generation in this process."""
+    import concurrent.futures
     import multiprocessing
 
     import datamodules.generate as gen
 
     one, two = tmp_path / "one.hdf5", tmp_path / "two.hdf5"
     gen.generate_robomimic("Lift", 3, one, images=True, fast_render=True)
+    pools = []
+
+    class CountedPool(concurrent.futures.ProcessPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            pools.append(args[0])
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", CountedPool)
     monkeypatch.setattr(gen, "ATTEMPTS_PER_WORKER", 1)
     stats = gen.generate_robomimic("Lift", 3, two, images=True, fast_render=True, workers=2)
     assert stats["written"] == 3 and stats["attempts"] == 3 and not multiprocessing.active_children()
+    assert pools == [2, 2]  # two rounds of two fresh worker processes: seeds 0-1, then 2-3 (stopped after seed 2)
     with h5py.File(one, "r") as f, h5py.File(two, "r") as g:
         assert sorted(f["data"]) == sorted(g["data"]) == ["demo_0", "demo_1", "demo_2"]
         for name in f["data"]:
