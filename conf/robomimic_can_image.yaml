@@ -2,6 +2,7 @@
 # image datasets (for a downloaded file: can/ph/image_v15.hdf5); the small CNN trains on a CPU, slowly.
 base: [robomimic_can.yaml, robomimic_lift_image.yaml]
 trainer:
+  max_epochs: 70  # 50 (Lift's) measured 84% here, under-fitted: val/loss still falling (RESULTS §12)
   logger:
     class_path: mtil.tracking.MTILMLFlowLogger
     init_args:
