@@ -2,7 +2,7 @@
 # image datasets (for a downloaded file: can/ph/image_v15.hdf5); the small CNN trains on a CPU, slowly.
 base: [robomimic_can.yaml, robomimic_lift_image.yaml]
 trainer:
-  max_epochs: 70  # 50 (Lift's) measured 84% here, under-fitted: val/loss still falling (RESULTS §12)
+  max_epochs: 70  # 96% of 50 rollouts in 82 min of fit here; 50 (Lift's) gave 84%, under-fitted (RESULTS §12)
   logger:
     class_path: mtil.tracking.MTILMLFlowLogger
     init_args:
