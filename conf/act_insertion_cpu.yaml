@@ -1,7 +1,7 @@
 # conf/act_cpu.yaml on sim_insertion (peg into socket, both arms): the 96x128 table region holding both spawn
 # boxes of a 240x320 top-camera render with the cheap settings, the small CNN with spatial softmax, crops to
-# 88x120, bf16 autocast. Not yet trained to a result
-# (issue vision-cpu); the low-dim twin (conf/act_insertion_lowdim.yaml) needed batch 4 and 400 epochs.
+# 88x120, bf16 autocast. Seed 100: 42% of 50 rollouts after 92 min of fit on a 2-core CPU (benchmarks/RESULTS.md
+# section 12); the low-dim twin (conf/act_insertion_lowdim.yaml) needed batch 4 and 400 epochs for its 87%.
 # python -m mtil fit --config conf/act_insertion_cpu.yaml
 base: act_cpu.yaml
 trainer:
