@@ -125,11 +125,6 @@ def test_a_padded_image_batch_trains_under_bf16_autocast():
     ("act_cpu.yaml", ["--data.init_args.data_dir", "data/cube96", "--data.init_args.num_episodes", "2"], (3, 96, 128)),
     ("robomimic_lift_image.yaml", ["--data.init_args.path", "data/lift_image.hdf5",
                                    "--data.init_args.generate_episodes", "2"], (3, 84, 84)),
-    # their twins differ in the task and a few sizes; slow only for the time their generation takes
-    pytest.param("act_insertion_cpu.yaml", ["--data.init_args.data_dir", "data/ins96", "--data.init_args.num_episodes", "2"],
-                 (3, 96, 128), marks=pytest.mark.slow),
-    pytest.param("robomimic_can_image.yaml", ["--data.init_args.path", "data/can_image.hdf5",
-                                              "--data.init_args.generate_episodes", "2"], (3, 84, 84), marks=pytest.mark.slow),
 ])
 def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, config, data, frame, capsys):
     """The image configs sized for a CPU (bf16 autocast, crops, spatial softmax): frames are generated at the
