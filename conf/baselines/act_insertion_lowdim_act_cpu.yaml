@@ -1,4 +1,4 @@
-# ACT on sim_insertion, low-dim, CPU size (hidden 128, ff 512, 2+2 layers, batch 64).
+# ACT on sim_insertion, low-dim, CPU size (hidden 128, ff 512, 2 encoder + 1 decoder layers, 2 CVAE layers, batch 64).
 # python -m mtil fit --config conf/baselines/act_insertion_lowdim_act_cpu.yaml
 base: ../act_insertion_lowdim.yaml
 trainer:
