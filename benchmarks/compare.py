@@ -58,7 +58,12 @@ def baseline(prefix: str, cpu: bool = True) -> dict[str, list[str]]:
             "act_sequential_lowdim": [f"baselines/act_sequential_lowdim_{prefix}{size}.yaml"],
             "act_insertion_lowdim": [f"baselines/act_insertion_lowdim_{prefix}{size}.yaml"],
             **{f"robomimic_{t}": [f"baselines/robomimic_{t}_{prefix}{size if prefix == 'dp' else ''}.yaml"]
-               for t in ("lift", "can", "square")}}
+               for t in ("lift", "can", "square")},
+            # images: ACT sim at the CPU image setting (act_cpu.yaml's region); Robomimic ACT at its small-CNN size, DP
+            # at the paper's (ResNet-18)
+            "act_cube_image": [f"baselines/act_{prefix}{size}.yaml"],
+            "act_insertion_image": [f"baselines/act_insertion_{prefix}{size}.yaml"],
+            **{f"robomimic_{t}_image": [f"baselines/robomimic_{t}_image_{prefix}.yaml"] for t in ("lift", "can")}}
 
 
 METHODS: dict[str, tuple[str, dict[str, list[str]]]] = {

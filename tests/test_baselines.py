@@ -136,6 +136,26 @@ def test_act_with_a_camera_runs_forward_and_backward():
     assert chunk.shape == (2, 4, 2)
 
 
+def test_small_cnn_cameras_give_act_a_token_per_cell_and_dp_spatial_softmax_keypoints():
+    """The CPU image configs: ACT reads the small CNN's 1/8-size feature map as one token per cell (ACT's design),
+    Diffusion Policy pools it with a spatial softmax (its visual core); both train on a 96x128 frame."""
+    spec = {"qpos": [3], "top": [3, 96, 128]}
+    frames = torch.randint(0, 255, (2, 2, 3, 96, 128), dtype=torch.uint8)
+    act = tiny_act(spec, 2, proprio_keys=["qpos"], image_backbone="small_cnn", pretrained=False, norm="group")
+    tokens, pos = act.net.image_tokens(frames[:, 0].float() / 255)
+    assert tokens.shape == (2, 12 * 16, 32) and pos.shape == (12 * 16, 32)
+    dp = DiffusionPolicy(spec, 2, down_dims=[16, 32], step_dim=16, groups=4, image_backbone="small_cnn", image_features=8)
+    assert dp.camera_features["top"](frames[:, 0]).shape == (2, 8)
+    for policy, steps in ((act, 1), (dp, 2)):
+        batch = {OBS: {"qpos": torch.randn(2, steps, 3), "top": frames[:, :steps]},
+                 ACTION: torch.randn(2, policy.window.action_steps, 2),
+                 ACTION_VALID: torch.ones(2, policy.window.action_steps, dtype=torch.bool)}
+        loss = policy.loss(batch)[0]
+        loss.backward()
+        cnn = next(p for n, p in policy.named_parameters() if "backbone" in n)
+        assert torch.isfinite(loss) and cnn.grad is not None and cnn.grad.abs().sum() > 0
+
+
 def memory_env(render_mode=None):
     return MemoryTaskEnv(task="cue", delay=4)
 

@@ -30,7 +30,8 @@ class ACTPolicy(WindowPolicy):
         hidden, ff, heads, enc_layers, dec_layers, vae_layers, latent_dim, dropout: ``ACTNetwork``.
         kl_weight: weight of the KL term (ACT: 10).
         image_backbone, pretrained, norm: the camera backbone (``EncoderConfig`` fields; ACT: ``resnet18``,
-            ImageNet weights, ``frozen_bn``).
+            ImageNet weights, ``frozen_bn``); its feature map becomes one token per cell (the small CNN: 64
+            channels at 1/8 of the frame's size).
         windows_per_batch: windows per training batch (ACT: 8).
     """
 

@@ -17,13 +17,13 @@ from mtil.normalize import Normalizer
 
 class ImageBackbone(nn.Module):
     """Frames (N, 3, H, W) uint8 or [0, 1] float -> features of the configured backbone, on frames normalised
-    with its own statistics (``ImageEncoder``'s backbone without its projection, chunking and caching). ``feature_map``: timm models return (N, C, h, w) maps (no global pooling), as ACT's
-    and Diffusion Policy's heads need; the project's small CNN gives (N, C) vectors."""
+    with its own statistics (``ImageEncoder``'s backbone without its projection, chunking and caching).
+    Returns (N, C, h, w) feature maps (no global pooling), as ACT's tokens and Diffusion Policy's spatial softmax
+    need."""
 
-    def __init__(self, cfg: EncoderConfig, feature_map: bool = True) -> None:
+    def __init__(self, cfg: EncoderConfig) -> None:
         super().__init__()
-        # the small CNN stays a vector (its 4x4 grid) here, as the baselines were measured with
-        self.net, self.channels, mean, std = create_image_backbone(cfg, feature_map=feature_map and cfg.image_backbone != "small_cnn")
+        self.net, self.channels, mean, std = create_image_backbone(cfg, feature_map=True)
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         self.frozen = cfg.frozen

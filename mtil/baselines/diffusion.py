@@ -42,14 +42,13 @@ def make_scheduler(kind: str, train_steps: int) -> Any:
 
 class CameraFeatures(nn.Module):
     """A camera's frames -> a feature vector: backbone map -> spatial softmax keypoints -> linear (robomimic's
-    visual core, as Diffusion Policy uses it); a vector backbone (small CNN) goes straight to the linear."""
+    visual core, as Diffusion Policy uses it), for the small CNN's map as for ResNet-18's."""
 
     def __init__(self, cfg: EncoderConfig, out: int = 64, keypoints: int = 32) -> None:
         super().__init__()
-        self.backbone = ImageBackbone(cfg, feature_map=True)
-        maps = cfg.image_backbone != "small_cnn"  # timm backbones give feature maps, the small CNN a vector
-        self.pool = SpatialSoftmax(self.backbone.channels, keypoints) if maps else nn.Identity()
-        self.proj = nn.Linear(2 * keypoints if maps else self.backbone.channels, out)
+        self.backbone = ImageBackbone(cfg)
+        self.pool = SpatialSoftmax(self.backbone.channels, keypoints)
+        self.proj = nn.Linear(2 * keypoints, out)
 
     def forward(self, frames: Tensor) -> Tensor:
         return self.proj(self.pool(self.backbone(frames)))

@@ -90,8 +90,8 @@ class ACTNetwork(nn.Module):
     Args:
         vector_dims: vector observation key -> size; each becomes one encoder token.
         proprio_keys: the vector keys the CVAE encoder conditions on (ACT: qpos).
-        cameras: camera keys; ``image_backbone`` maps (N, 3, H, W) normalised frames to (N, C, h, w) feature maps
-            (a (N, C) vector counts as one token), ``image_channels`` = C.
+        cameras: camera keys; ``image_backbone`` maps (N, 3, H, W) normalised frames to (N, C, h, w) feature maps,
+            ``image_channels`` = C.
         action_dim, chunk_size: A and K.
         hidden, ff, heads, enc_layers, dec_layers, vae_layers, latent_dim, dropout: ACT's sizes (512, 3200, 8, 4,
             1 used of 7, 4, 32, 0.1).
@@ -148,10 +148,7 @@ class ACTNetwork(nn.Module):
 
     def image_tokens(self, frames: Tensor) -> tuple[Tensor, Tensor]:
         """Normalised frames (B, 3, H, W) -> tokens (B, n, hidden) and their positions (n, hidden)."""
-        feat = self.image_backbone(frames)
-        if feat.ndim == 2:
-            feat = feat[:, :, None, None]
-        feat = self.image_in(feat)  # (B, hidden, h, w)
+        feat = self.image_in(self.image_backbone(frames))  # (B, hidden, h, w)
         _, _, h, w = feat.shape
         return feat.flatten(2).transpose(1, 2), sine_positions_2d(h, w, self.hidden).to(feat)
 
