@@ -20,6 +20,7 @@ from mtil.batch import ACTION, ACTION_VALID, INDEX, MASK, OBS, STEP, TRAJECTORY,
 from mtil.cli import cli_main, main
 from mtil.envs.memory import MemoryTaskEnv
 from mtil.nn.act import act_l1, kl_divergence, sine_positions_2d
+from mtil.nn.encoders import SpatialSoftmax
 from mtil.rollout import control_aggregation, run_episodes
 
 
@@ -146,6 +147,7 @@ def test_small_cnn_cameras_give_act_a_token_per_cell_and_dp_spatial_softmax_keyp
     assert tokens.shape == (2, 12 * 16, 32) and pos.shape == (12 * 16, 32)
     dp = DiffusionPolicy(spec, 2, down_dims=[16, 32], step_dim=16, groups=4, image_backbone="small_cnn", image_features=8)
     assert dp.camera_features["top"](frames[:, 0]).shape == (2, 8)
+    assert isinstance(dp.camera_features["top"].pool, SpatialSoftmax) and dp.camera_features["top"].proj.in_features == 64
     for policy, steps in ((act, 1), (dp, 2)):
         batch = {OBS: {"qpos": torch.randn(2, steps, 3), "top": frames[:, :steps]},
                  ACTION: torch.randn(2, policy.window.action_steps, 2),
