@@ -76,6 +76,14 @@ def test_stage_tracker_keeps_the_order_and_names_the_first_mistake():
     assert t.failure is None
     t.update({frozenset(("peg", "table"))}, peg_at([0, 0.5, 0.01]))
     assert t.stage == 1 and t.reason() == "dropped the peg after stage 1"
+    # after socket A, let go at socket B's mouth (the end against the rim, the peg tipped onto the table), or elsewhere
+    rim = np.array([*(seq.SOCKETS["b"] + [seq.SLEEVE_HALF_LEN + seq.PEG_HALF[0] - 0.01, 0, -0.03]), 1.0, 0, 0, 0])
+    for pose, reason in [(rim, "let go of the peg short of socket B"), (air, "dropped the peg after stage 3")]:
+        t = seq.StageTracker()
+        for contacts, peg in [(left, air), (right, air), (right, in_a)]:
+            t.update(contacts, peg)
+        t.update({frozenset(("peg", "table"))}, pose)
+        assert t.stage == 3 and t.reason() == reason
 
 
 def test_the_two_ready_pose_holds_look_alike(demo):

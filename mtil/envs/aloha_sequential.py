@@ -111,6 +111,13 @@ def inserted(peg_pose: np.ndarray, socket: str) -> bool:
             and abs(rel[2]) < SLEEVE_INNER)
 
 
+def at_mouth(peg_pose: np.ndarray, socket: str) -> bool:
+    """The peg's -x end is in front of or just inside ``socket``'s sleeve (within 3 cm of its mouth, in line
+    with it in y): where a peg lands that was let go against the rim instead of inserted."""
+    rel = peg_end(peg_pose) - SOCKETS[socket]
+    return 0 < rel[0] < SLEEVE_HALF_LEN + 0.03 and abs(rel[1]) < SLEEVE_INNER
+
+
 @dataclass
 class StageTracker:
     """The stages reached in order, from contacts, and the first thing that went wrong.
@@ -142,7 +149,11 @@ class StageTracker:
         if self.failure is None and self.stage < 3 and (in_socket("b") or peg_touches("socket_b")):
             self.failure = "went to socket B before A"
         if self.failure is None and 1 <= self.stage < 4 and on_table and not (held["left"] or held["right"]):
-            self.failure = f"dropped the peg after stage {self.stage}"  # on the table and in no gripper
+            target = {2: "a", 3: "b"}.get(self.stage)  # the socket it was on its way into
+            if target and at_mouth(peg_pose, target):  # let go there, not inserted (e.g. against the sleeve's rim)
+                self.failure = f"let go of the peg short of socket {target.upper()}"
+            else:
+                self.failure = f"dropped the peg after stage {self.stage}"  # on the table and in no gripper
         return self.stage
 
     def reason(self) -> str | None:
