@@ -109,13 +109,12 @@ LEFT_GRASP = np.array([-0.05, 0.0, 0.0])  # the left gripper takes the peg's -x 
 RIGHT_GRASP = np.array([0.05, 0.0, 0.01])  # the right one its +x half
 HANDOVER_T = 235  # the peg has come to rest in the left gripper: the right gripper aims at where it is
 REPLAN_T = 330  # both arms reach their hold targets (the soft weld settles over the next ~15 steps)
-# How much lower than the press below aims at each socket (the whole approach, outside to press). Measured on the
+# How much lower the approach to each socket aims (the waypoint outside it and the press alike). Measured on the
 # joint replays of 150 demonstrations without it: the peg's end reached socket B's mouth 12.4 mm above the sleeve's
 # axis (5-95%: 11.4-13.2; socket A 9.0), where ~13 mm is the most that still goes in, and policies that aimed 2-3 mm
 # higher hit the rim and let go of the peg outside it (counted "dropped the peg after stage 3" then, "let go of
 # the peg short of socket B" now).
 SOCKET_AIM_DZ = {"a": 0.0, "b": -0.010}
-
 
 
 def sequential_insertion_waypoints(peg_xyz: np.ndarray, left0: np.ndarray, right0: np.ndarray, holds: tuple[int, int],
