@@ -40,9 +40,9 @@ def test_scripted_insertions_enter_both_sleeves_with_room_to_spare(demo):
     still goes in is ~13 mm; socket B was entered at 12.4 mm before ``SOCKET_AIM_DZ``, and policies missed it)."""
     for name, socket in seq.SOCKETS.items():
         rel = np.array([seq.peg_end(x) for x in demo.env_state]) - socket
-        at_mouth = np.flatnonzero((np.abs(rel[:, 1]) < 0.005) & (np.abs(rel[:, 0] - seq.SLEEVE_HALF_LEN) < 0.005))
-        assert len(at_mouth), f"the peg's end never reached socket {name}'s mouth"
-        assert abs(rel[at_mouth[0], 2]) < 0.010, f"socket {name}: {rel[at_mouth[0], 2] * 1000:.1f} mm off the axis"
+        crossing = np.flatnonzero((np.abs(rel[:, 1]) < 0.005) & (np.abs(rel[:, 0] - seq.SLEEVE_HALF_LEN) < 0.005))
+        assert len(crossing), f"the peg's end never reached socket {name}'s mouth"
+        assert abs(rel[crossing[0], 2]) < 0.010, f"socket {name}: {rel[crossing[0], 2] * 1000:.1f} mm off the axis"
 
 
 def test_stage_detector_on_hand_placed_pegs():
