@@ -70,9 +70,16 @@ def main() -> None:
           f"{hold_max.max():.4f} | {np.median(step_max):.4f} / — | — |")
     print(f"| normalised L2 distance: median / max | {np.median(hold_l2):.3f} / {hold_l2.max():.3f} | "
           f"{np.median(step_l2):.3f} / — | {np.median(across) if across else float('nan'):.3f} / — |")
-    worst = np.argmax(np.abs(np.stack([a - b for a, b in ends])).mean(0) / sd)
+    diff = np.stack([b - a for a, b in ends])  # hold 2 minus hold 1, per episode
     names = [f"qpos[{i}]" for i in range(14)] + ["peg x", "peg y", "peg z", "peg qw", "peg qx", "peg qy", "peg qz"]
-    print(f"(the entry that differs most between the holds, normalised: {names[worst]})")
+    print(f"(the entry that differs most between the holds, normalised: {names[np.argmax(np.abs(diff).mean(0) / sd)]})")
+    # A difference with the same sign in every episode is one a memoryless policy can learn to read; one whose sign
+    # changes from episode to episode (e.g. where static friction stops a joint) tells it much less.
+    print("\n| entry (hold 2 - hold 1) | median | median of abs | same sign as the median |")
+    print("|---|---:|---:|---:|")
+    for i in np.argsort(-np.median(np.abs(diff), 0))[:6]:
+        med = np.median(diff[:, i])
+        print(f"| {names[i]} | {med:+.4f} | {np.median(np.abs(diff[:, i])):.4f} | {np.mean(np.sign(diff[:, i]) == np.sign(med)):.0%} |")
 
 
 if __name__ == "__main__":

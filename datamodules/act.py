@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from datamodules.episodes import EpisodeDataModule, episode_info, list_episodes
-from datamodules.generate import generate_act_episodes
+from datamodules.generate import check_script_version, generate_act_episodes
 from mtil.batch import OBS
 
 
@@ -101,7 +101,7 @@ class ACTDataModule(EpisodeDataModule):
         from mtil.envs.aloha import check_roi
 
         self.gen_roi = check_roi(gen_roi, gen_height, gen_width)
-        self.region_checked = False
+        self.files_checked = False
         if self.gen_roi is not None and image_size is not None:
             raise ValueError("data.gen_roi and data.image_size exclude each other: choose the region's size with gen_roi")
 
@@ -112,9 +112,12 @@ class ACTDataModule(EpisodeDataModule):
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
         if self.data_dir.is_dir() and list_episodes(self.data_dir):
             shapes, action_dim = self.file_spec()
-            if self.obs_mode == "images" and not self.region_checked:
-                self.check_region()
-                self.region_checked = True
+            if not self.files_checked:
+                for path in list_episodes(self.data_dir):
+                    check_script_version(path, self.task)
+                if self.obs_mode == "images":
+                    self.check_region()
+                self.files_checked = True
             if self.obs_mode == "lowdim" and "env_state" not in shapes:
                 cams = sorted(k for k, v in shapes.items() if len(v) == 3)
                 raise ValueError(

@@ -74,6 +74,21 @@ def gigabytes(n: float) -> str:
     return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.0f} MB"
 
 
+def check_script_version(path: Path, task: str) -> None:
+    """Refuse an episode our generator wrote with an older version of ``task``'s script (``SCRIPT_VERSION``; an
+    episode without the stamp is version 1). Episodes that are not ours (ACT's recordings) are not checked."""
+    from mtil.envs.aloha_scripted import SCRIPT_VERSION
+
+    info = episode_info(path)
+    if not info:
+        return
+    stored, current = int(info.get("script", 1)), SCRIPT_VERSION.get(task, 1)
+    if stored != current:
+        raise ValueError(f"{path}: written by version {stored} of the {task} script, this checkout's is {current} "
+                         f"(aloha_scripted.SCRIPT_VERSION): delete {path.parent} to generate the episodes again, or "
+                         f"point data_dir at another directory")
+
+
 def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Sequence[str] = ("top",), height: int = 480,
                           width: int = 640, compression: str | None = DEFAULT_COMPRESSION, env_state: bool = True,
                           seed: int = 0, max_attempts: int | None = None, fast_render: bool = False,
@@ -90,7 +105,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     number of stages reached by each step.
     """
     from mtil.envs.aloha import AlohaEnv, check_roi
-    from mtil.envs.aloha_scripted import generate_demonstration
+    from mtil.envs.aloha_scripted import SCRIPT_VERSION, generate_demonstration
 
     roi = check_roi(roi, height, width)
     out = Path(out)
@@ -98,6 +113,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     existing = list_episodes(out)
     next_seed = seed
     for p in existing:
+        check_script_version(p, task)
         info = episode_info(p)
         if info and info.get("roi") != roi:
             raise ValueError(f"{p}: written with roi {info.get('roi')}, asked for {roi}; "
@@ -136,7 +152,7 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                 lowdim["env_state"] = demo.env_state
             write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
                           info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward,
-                                "fast_render": fast_render, **({"roi": roi} if roi else {})},
+                                "fast_render": fast_render, "script": SCRIPT_VERSION.get(task, 1), **({"roi": roi} if roi else {})},
                           extra=None if demo.stage is None else {"stage": demo.stage})
             stats["final_success"] += int(demo.final_reward >= 4)
             stats["written"] += 1

@@ -10,7 +10,7 @@ from mtil.envs import aloha_sequential as seq
 
 pytestmark = pytest.mark.sim
 
-# measured on seeds 0-11: the hold ends differ by at most 0.024 (a joint angle in rad or a quaternion entry) and
+# measured on seeds 0-49: the hold ends differ by at most 0.029 (a joint angle in rad or a quaternion entry) and
 # the demonstrations' median step-to-step change of the largest entry is 0.012 (benchmarks/RESULTS.md)
 HOLD_TOLERANCE = 0.03
 
@@ -96,6 +96,13 @@ def test_the_two_ready_pose_holds_look_alike(demo):
     obs = np.concatenate([demo.qpos, demo.env_state], 1)
     assert demo.stage[end1] == 2 and demo.stage[end2] == 3
     assert np.abs(obs[end1] - obs[end2]).max() < HOLD_TOLERANCE
+    # what differed the same way in every episode, and so told a memoryless policy which hold it was in, no longer
+    # does (benchmarks/RESULTS.md §10; seed 3 before session 26: left arm 0.0059 rad, peg orientation 0.0129): the
+    # resting left arm, and the peg's pitch after being pressed into socket A (the largest left is the right arm's
+    # shoulder, which static friction stops either side of its target)
+    diff = np.abs(obs[end1] - obs[end2])
+    assert diff[:6].max() < 0.002, f"left arm: {diff[:6].max():.4f} rad"
+    assert diff[17:].max() < 0.007, f"peg orientation: {diff[17:].max():.4f}"
     # while the peg is on its way between them, the observation is far from the hold's
     assert np.abs(obs[end1 + 60] - obs[end1]).max() > 10 * HOLD_TOLERANCE
 
@@ -119,3 +126,32 @@ def test_headless_rollout_logs_stages_and_failure_reasons():
     assert s["stage_success"] == [0.0] * 4  # four stages logged, none reached in five steps
     assert s["failures"] == {"the left gripper never lifted the peg": 2}
     assert len(frames) == 6 and frames[0].shape == (240, 320, 3)
+
+
+def test_episodes_of_an_older_script_are_refused(tmp_path):
+    """Episodes generated before the script last changed (session 26: ``SCRIPT_VERSION``) are not trained on nor
+    continued: the message names the file, both versions and what to do."""
+    from datamodules.act import ACTDataModule
+    from datamodules.episodes import episode_info, write_episode
+    from datamodules.generate import generate_act_episodes
+    from mtil.envs.aloha_scripted import SCRIPT_VERSION
+
+    T, current = 5, SCRIPT_VERSION[seq.TASK]
+    lowdim = {"qpos": np.zeros((T, 14)), "qvel": np.zeros((T, 14)), "env_state": np.zeros((T, 7))}
+
+    def episode(directory, task, **stamp):
+        directory.mkdir()
+        write_episode(directory / "episode_0.hdf5", np.zeros((T, 14)), lowdim, info={"seed": 0, "task": task, **stamp})
+        return ACTDataModule(str(directory), task=task, obs_mode="lowdim", generate=False, num_episodes=1)
+
+    old = episode(tmp_path / "old", seq.TASK)  # written before the stamp existed: version 1
+    with pytest.raises(ValueError, match=rf"episode_0.hdf5: written by version 1 of the {seq.TASK} script, this "
+                                         rf"checkout's is {current} .*delete .*old to generate the episodes again"):
+        _ = old.obs_spec
+    with pytest.raises(ValueError, match="written by version 1"):
+        generate_act_episodes(seq.TASK, 2, tmp_path / "old", cameras=())
+    assert episode(tmp_path / "new", seq.TASK, script=current).obs_spec["env_state"] == [7]
+    generate_act_episodes(seq.TASK, 1, tmp_path / "generated", cameras=())  # and the generator writes the stamp
+    assert episode_info(tmp_path / "generated" / "episode_0.hdf5")["script"] == current
+    # ACT's own tasks have not changed their script: their episodes without the stamp are read as before
+    assert episode(tmp_path / "cube", "sim_transfer_cube").obs_spec["env_state"] == [7]

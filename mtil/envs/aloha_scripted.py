@@ -115,6 +115,11 @@ REPLAN_T = 330  # both arms reach their hold targets (the soft weld settles over
 # higher hit the rim and let go of the peg outside it (counted "dropped the peg after stage 3" then, "let go of
 # the peg short of socket B" now).
 SOCKET_AIM_DZ = {"a": 0.0, "b": -0.010}
+# The version of each task's scripted demonstrations, stored with every generated episode; raised whenever a change
+# makes the script write different episodes, so that a directory of older ones is not trained on unknowingly.
+# sim_sequential_insertion: 2 = SOCKET_AIM_DZ (session 25); 3 = the peg's torsional friction 1.0 and the resting
+# left arm's held targets (session 26).
+SCRIPT_VERSION = {seq.TASK: 3}
 
 
 def sequential_insertion_waypoints(peg_xyz: np.ndarray, left0: np.ndarray, right0: np.ndarray, holds: tuple[int, int],
@@ -240,6 +245,9 @@ def generate_demonstration(task: str, seed: int, cameras: tuple[str, ...] = ("to
     ctrl = np.stack(grippers)
     norm = lambda x: (x - PUPPET_GRIPPER_POSITION_CLOSE) / (PUPPET_GRIPPER_POSITION_OPEN - PUPPET_GRIPPER_POSITION_CLOSE)  # noqa: E731
     traj[:, 6], traj[:, 13] = norm(ctrl[:, 0]), norm(ctrl[:, 2])
+    if task == seq.TASK:  # the left arm has let go and rests: its targets stay where they are at REPLAN_T, as the
+        # end-effector rollout's joints creep ~0.01 rad more over the 200 steps between the holds (the soft weld settling)
+        traj[REPLAN_T:, :6] = traj[REPLAN_T, :6]
 
     obs, _ = joint_env.reset(seed=seed, options={"object_poses": poses})
     rec: dict[str, list[Any]] = {"qpos": [], "qvel": [], "env_state": [], **{c: [] for c in cameras}}

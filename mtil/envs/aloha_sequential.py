@@ -69,11 +69,11 @@ def scene_xml(mode: str) -> str:
     src = (ASSETS_DIR / stem).read_text()
     start, end = src.index('<body name="peg"'), src.index("</worldbody>")
     hx, hy, hz = PEG_HALF
-    # torsional friction 40x ACT's peg: held 5 cm off-centre, the peg must not pivot in the fingers (nor tilt when pressed
-    # into a socket, which would tell the two holds apart)
+    # torsional friction 200x ACT's peg: held 5 cm off-centre, the peg must not pivot in the fingers, nor tilt when pressed
+    # into socket A, which would tell the two holds apart (at 0.2 it came out of A pitched ~1.4 degrees, in every episode)
     peg = (f'<body name="peg" pos="-0.18 0.5 {hz}">\n    <joint name="peg_joint" type="free" frictionloss="0.01"/>\n'
            '    <inertial pos="0 0 0" mass="0.05" diaginertia="0.002 0.002 0.002"/>\n'
-           f'    <geom condim="4" solimp="2 1 0.01" solref="0.01 1" friction="1 0.2 0.0001" size="{hx} {hy} {hz}" '
+           f'    <geom condim="4" solimp="2 1 0.01" solref="0.01 1" friction="1 1.0 0.0001" size="{hx} {hy} {hz}" '
            'type="box" name="peg" rgba="1 0 0 1"/>\n</body>')
     objects = "\n".join([peg, *(_socket_xml(n, c) for n, c in SOCKETS.items())])
     src = src[:start] + objects + "\n" + src[end:]
