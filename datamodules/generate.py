@@ -74,12 +74,13 @@ def gigabytes(n: float) -> str:
     return f"{n / 1e9:.1f} GB" if n >= 1e8 else f"{n / 1e6:.0f} MB"
 
 
-def check_script_version(path: Path, task: str) -> None:
+def check_script_version(path: Path, task: str, info: Mapping[str, Any] | None = None) -> None:
     """Refuse an episode our generator wrote with an older version of ``task``'s script (``SCRIPT_VERSION``; an
-    episode without the stamp is version 1). Episodes that are not ours (ACT's recordings) are not checked."""
+    episode without the stamp is version 1). Episodes that are not ours (ACT's recordings) are not checked.
+    ``info``: the episode's ``episode_info`` when the caller has read it already."""
     from mtil.envs.aloha_scripted import SCRIPT_VERSION
 
-    info = episode_info(path)
+    info = episode_info(path) if info is None else info
     if not info:
         return
     stored, current = int(info.get("script", 1)), SCRIPT_VERSION.get(task, 1)
@@ -113,8 +114,8 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     existing = list_episodes(out)
     next_seed = seed
     for p in existing:
-        check_script_version(p, task)
         info = episode_info(p)
+        check_script_version(p, task, info)
         if info and info.get("roi") != roi:
             raise ValueError(f"{p}: written with roi {info.get('roi')}, asked for {roi}; "
                              f"continue with the same region or write to another directory")
