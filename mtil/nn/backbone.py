@@ -90,6 +90,11 @@ class SequenceBackbone(nn.Module):
     def step(self, x: Tensor, state: Any) -> tuple[Tensor, Any]:
         raise NotImplementedError
 
+    def outputs(self, x: Tensor) -> Tensor:
+        """``forward(x)[0]`` from the zero state, where the state after the last step is not wanted (history
+        windows); a backbone overrides it where skipping that state saves work."""
+        return self.forward(x)[0]
+
     def _check_input(self, x: Tensor, rank: int, what: str) -> None:
         check_input(x, rank, self.d_model, f"{type(self).__name__}.{what}")
 
@@ -135,6 +140,9 @@ class MambaBlock(nn.Module):
         y, state = self.mixer.step(self.norm(x), state)
         return self._mlp(x + self.drop(y)), state
 
+    def outputs(self, x: Tensor) -> Tensor:
+        return self._mlp(x + self.drop(self.mixer.outputs(self.norm(x))))
+
 
 class MambaBackbone(SequenceBackbone):
     """MTIL's backbone: stacked Mamba-2 blocks whose states carry the whole trajectory history."""
@@ -173,6 +181,12 @@ class MambaBackbone(SequenceBackbone):
             x, s = block(x, s)
             new.append(s)
         return self.norm_f(x), MambaBackboneState(tuple(new))
+
+    def outputs(self, x: Tensor) -> Tensor:
+        self._check_input(x, 3, "outputs")
+        for block in self.blocks:
+            x = block.outputs(x)
+        return self.norm_f(x)
 
     def step(self, x: Tensor, state: MambaBackboneState) -> tuple[Tensor, MambaBackboneState]:
         """x: (B, d_model) -> y: (B, d_model) and the new state."""

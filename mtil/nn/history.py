@@ -44,8 +44,7 @@ class WindowedBackbone(SequenceBackbone):
             recent = x[:, :1].expand(bsz, k - 1, d)
         seq = torch.cat([recent.to(x.dtype), x], dim=1)  # (B, k-1+L, d)
         windows = seq.unfold(1, k, 1).permute(0, 1, 3, 2).reshape(bsz * seqlen, k, d)  # (B*L, k, d)
-        y, _ = self.backbone(windows)
-        y = y[:, -1].view(bsz, seqlen, d)
+        y = self.backbone.outputs(windows)[:, -1].view(bsz, seqlen, d)
         return y, WindowState(seq[:, seq.size(1) - (k - 1):])
 
     def step(self, x: Tensor, state: WindowState) -> tuple[Tensor, WindowState]:

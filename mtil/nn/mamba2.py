@@ -169,12 +169,23 @@ class Mamba2(nn.Module):
         self._check_input(x, 3, "forward")
         bsz, seqlen, _ = x.shape
         fresh = state is None  # a zero SSM state: the scan may skip what enters from before (ssd_chunked)
-        if state is None:
-            state = self.init_state(bsz, x.device, x.dtype)
-        self.check_state(state, bsz)
+        if state is None and self._use_fused(x):
+            state = self.init_state(bsz, x.device, x.dtype)  # the fused kernel takes its zeros as a tensor
+        if state is not None:
+            self.check_state(state, bsz)
         if getattr(self, "compile", False) and not self._use_fused(x):
             return self._compiled_fn("_parallel", x)(x, state, fresh)
         return self._parallel(x, state, fresh)
+
+    def outputs(self, x: Tensor) -> Tensor:
+        """``forward(x)[0]`` from the zero state, without the state after the last step (a history window runs
+        B·L short sequences and keeps none of their states: computing them was most of its cost)."""
+        self._check_input(x, 3, "outputs")
+        if getattr(self, "compile", False) and not self._use_fused(x):
+            return self._compiled_fn("_parallel", x)(x, None, True, False)[0]
+        if self._use_fused(x):
+            return self.forward(x)[0]
+        return self._parallel(x, None, True, False)[0]
 
     def _compiled_fn(self, name: str, x: Tensor):
         """``torch.compile`` of method ``name``, built on first use (one graph per input shape: dynamic shapes do
@@ -186,13 +197,21 @@ class Mamba2(nn.Module):
         state["_compiled"] = None  # compiled functions belong to their process
         return state
 
-    def _parallel(self, x: Tensor, state: Mamba2State, fresh: bool) -> tuple[Tensor, Mamba2State]:
+    def _parallel(
+        self, x: Tensor, state: Mamba2State | None, fresh: bool, need_state: bool = True
+    ) -> tuple[Tensor, Mamba2State | None]:
+        """state may be None when fresh (the zero state); need_state=False returns None for the state after."""
         z, xbc, dt = self._split(self.in_proj(x))  # (B, L, d_inner), (B, L, conv_dim), (B, L, H)
 
         # Causal depthwise conv: the carried window stands in for the left padding (from a zero state, the
         # convolution's own zero padding does, without concatenating a copy of the input).
         k, seqlen = self.d_conv - 1, x.size(1)
-        if fresh:
+        conv_state = None
+        if fresh and seqlen == 1 and not need_state:
+            # one step from a zero state (a Markovian window): only the conv's last tap sees an input
+            conv = xbc.transpose(1, 2) * self.conv1d.weight[:, 0, -1:]  # (B, conv_dim, 1)
+            conv = conv if self.conv1d.bias is None else conv + self.conv1d.bias[:, None]
+        elif fresh:
             xt = xbc.transpose(1, 2)  # (B, conv_dim, L)
             tail = xt[..., max(seqlen - k, 0):]
             conv_state = F.pad(tail, (k - tail.size(-1), 0)) if tail.size(-1) < k else tail
@@ -212,11 +231,12 @@ class Mamba2(nn.Module):
             ssm_state = ssm_state.float()
         else:
             y, ssm_state = ssd_chunked(
-                xh * dt[..., None].to(xh.dtype), a * dt, b, c, self.block_len, None if fresh else state.ssm
+                xh * dt[..., None].to(xh.dtype), a * dt, b, c, self.block_len, None if fresh else state.ssm,
+                final_state=need_state,
             )
         y = y + xh * self.D[:, None].to(y.dtype)  # (B, L, H, P)
         y = self.norm(y.flatten(-2), z)
-        return self.out_proj(y), Mamba2State(conv_state, ssm_state)
+        return self.out_proj(y), Mamba2State(conv_state, ssm_state) if need_state else None
 
     def step(self, x: Tensor, state: Mamba2State) -> tuple[Tensor, Mamba2State]:
         """One recurrent step.

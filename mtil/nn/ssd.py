@@ -75,8 +75,9 @@ def block_decay(a: Tensor) -> Tensor:
 
 
 def ssd_chunked(
-    x: Tensor, a: Tensor, b: Tensor, c: Tensor, chunk_size: int, initial_state: Tensor | None = None
-) -> tuple[Tensor, Tensor]:
+    x: Tensor, a: Tensor, b: Tensor, c: Tensor, chunk_size: int, initial_state: Tensor | None = None,
+    final_state: bool = True,
+) -> tuple[Tensor, Tensor | None]:
     """Parallel SSD scan over a whole sequence.
 
     Args:
@@ -86,6 +87,8 @@ def ssd_chunked(
         c: (b, l, g, n) output projections.
         chunk_size: block length of the quadratic intra-chunk step.
         initial_state: (b, h, p, n) state before the first step, or None for zeros.
+        final_state: False when the caller will not use the state after the last step (history windows): for a
+            sequence of one block from a zero state, that state is then not computed, and None is returned for it.
 
     Returns:
         y: (b, l, h, p) outputs in x's dtype; final_state: (b, h, p, n) fp32 state after the last step.
@@ -119,6 +122,14 @@ def ssd_chunked(
     scores = cb[:, :, None] * block_decay(a)  # (b, g, q, c, t, s)
     y_diag = scores @ x_heads  # (b, g, q, c, t, p)
 
+    one_block = initial_state is None and nc == 1
+    if one_block:
+        # One block from a zero state (short history windows): nothing enters the block, so the output is the
+        # intra-block part alone, and the final state (below, when wanted) is the block's own contribution.
+        y = y_diag.permute(0, 3, 4, 1, 2, 5).reshape(bsz, s, nheads, headdim)[:, :seqlen]  # (b, c=1, t, g, q, p)
+        if not final_state:
+            return y.to(out_dtype), None
+
     # 2. Each chunk's own contribution to the state at its end.
     decay_to_end = torch.exp(a_cum[..., -1:] - a_cum)  # (b, g, q, c, s)
     xw = (x_heads * decay_to_end[..., None]).permute(0, 1, 3, 4, 2, 5).reshape(bsz, ngroups, nc, s, q * headdim)
@@ -126,10 +137,7 @@ def ssd_chunked(
 
     # 3. Inter-chunk recurrence: carry the states across chunk boundaries (a short scan over c+1 entries).
     chunk_states = chunk_states.view(bsz, ngroups, nc, q, headdim * dstate).transpose(2, 3)  # (b, g, q, c, p*n)
-    if initial_state is None and nc == 1:
-        # One block from a zero state (short history windows): nothing enters the block, so the output is the
-        # intra-block part alone and the final state is the block's own contribution.
-        y = y_diag.permute(0, 3, 4, 1, 2, 5).reshape(bsz, s, nheads, headdim)[:, :seqlen]  # (b, c=1, t, g, q, p)
+    if one_block:
         return y.to(out_dtype), chunk_states[:, :, :, 0].reshape(bsz, nheads, headdim, dstate)
     if initial_state is None:
         init = chunk_states.new_zeros(bsz, ngroups, q, 1, headdim * dstate)
@@ -138,7 +146,7 @@ def ssd_chunked(
     chunk_states = torch.cat([init, chunk_states], dim=3)  # (b, g, q, c+1, p*n)
     chunk_decay = torch.exp(segsum(F.pad(a_cum[..., -1], (1, 0))))  # (b, g, q, z=c+1, c+1)
     states = chunk_decay @ chunk_states  # (b, g, q, z, p*n)
-    final_state = states[:, :, :, -1].reshape(bsz, nheads, headdim, dstate)
+    end_state = states[:, :, :, -1].reshape(bsz, nheads, headdim, dstate)
     states = states[:, :, :, :-1]  # state entering each chunk
 
     # 4. Inter-chunk outputs: what the state entering each chunk contributes to every position in it.
@@ -148,7 +156,7 @@ def ssd_chunked(
 
     y = y_off + y_diag.permute(0, 1, 3, 4, 2, 5)  # (b, g, c, t, q, p)
     y = y.permute(0, 2, 3, 1, 4, 5).reshape(bsz, nc * s, nheads, headdim)[:, :seqlen]
-    return y.to(out_dtype), final_state
+    return y.to(out_dtype), end_state
 
 
 def ssd_step(x: Tensor, a: Tensor, b: Tensor, c: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:

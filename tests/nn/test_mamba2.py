@@ -69,6 +69,34 @@ def test_from_a_zero_state_the_short_path_matches_the_reference():
     assert (y - y_ref).abs().max() <= TOL and (s.ssm - s_ref.ssm).abs().max() <= TOL
 
 
+def test_outputs_without_the_end_state_equal_forward_values_and_gradients():
+    """``outputs`` (a history window's path: no end state, one step's conv from its last tap) computes forward's
+    y, gradients too, for one-step and multi-step sequences; the scan then returns no state."""
+    from mtil.nn import BackboneConfig, MambaBackbone
+
+    torch.manual_seed(0)
+    b, h, p, n, g = 3, 4, 8, 6, 2
+    x, a = torch.randn(b, 5, h, p), -torch.rand(b, 5, h)
+    bb, cc = torch.randn(b, 5, g, n), torch.randn(b, 5, g, n)
+    y, f = ssd_chunked(x, a, bb, cc, 64, None, final_state=False)
+    assert f is None and (y - ssd_chunked(x, a, bb, cc, 64, None)[0]).abs().max() == 0
+    backbone = MambaBackbone(BackboneConfig(d_model=32, n_layers=2, d_state=8, headdim=8, block_len=16))
+    for layer in (backbone.blocks[0].mixer, backbone):
+        for length in (1, 7):
+            xa = torch.randn(40, length, 32, requires_grad=True)
+            xb = xa.detach().clone().requires_grad_()
+            ya, yb = layer(xa)[0], layer.outputs(xb)
+            assert (ya - yb).abs().max() <= TOL, (type(layer).__name__, length)
+            layer.zero_grad()
+            ya.square().mean().backward()
+            grads = [q.grad.clone() for q in layer.parameters()]
+            layer.zero_grad()
+            yb.square().mean().backward()
+            assert (xa.grad - xb.grad).abs().max() <= TOL
+            for (name, q), ga in zip(layer.named_parameters(), grads):
+                assert (q.grad - ga).abs().max() <= 1e-4 * (1 + ga.abs().max()), (name, length)
+
+
 def test_long_sequence_strong_decay_is_finite():
     """The segment sums must not overflow: large dt*A over a long sequence."""
     b, l, h, p, n = 1, 2048, 2, 4, 4
