@@ -110,10 +110,11 @@ class ACTDataModule(EpisodeDataModule):
         return list(self.camera_args) if self.cache_features else []
 
     def stored_shapes(self) -> tuple[dict[str, tuple[int, ...]], int]:
-        if self.data_dir.is_dir() and list_episodes(self.data_dir):
+        episodes = list_episodes(self.data_dir) if self.data_dir.is_dir() else []
+        if episodes:
             shapes, action_dim = self.file_spec()
             if not self.files_checked:
-                for path in list_episodes(self.data_dir):
+                for path in episodes:
                     check_script_version(path, self.task)
                 if self.obs_mode == "images":
                     self.check_region()

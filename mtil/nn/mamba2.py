@@ -181,11 +181,10 @@ class Mamba2(nn.Module):
         """``forward(x)[0]`` from the zero state, without the state after the last step (a history window runs
         B·L short sequences and keeps none of their states: computing them was most of its cost)."""
         self._check_input(x, 3, "outputs")
-        if getattr(self, "compile", False) and not self._use_fused(x):
-            return self._compiled_fn("_parallel", x)(x, None, True, False)[0]
         if self._use_fused(x):
             return self.forward(x)[0]
-        return self._parallel(x, None, True, False)[0]
+        parallel = self._compiled_fn("_parallel", x) if getattr(self, "compile", False) else self._parallel
+        return parallel(x, None, True, False)[0]
 
     def _compiled_fn(self, name: str, x: Tensor):
         """``torch.compile`` of method ``name``, built on first use (one graph per input shape: dynamic shapes do

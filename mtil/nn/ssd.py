@@ -91,7 +91,8 @@ def ssd_chunked(
             sequence of one block from a zero state, that state is then not computed, and None is returned for it.
 
     Returns:
-        y: (b, l, h, p) outputs in x's dtype; final_state: (b, h, p, n) fp32 state after the last step.
+        y: (b, l, h, p) outputs in x's dtype; the (b, h, p, n) fp32 state after the last step (None when it was
+        not wanted and not computed).
 
     Extra dims: q heads per group (h = g * q), z chunk index on the inter-chunk scan. B and C are contracted per
     group, not per head, which is what keeps this affordable on a CPU.
