@@ -50,3 +50,11 @@ def masked_chunk_loss(pred: Tensor, targets: Tensor, valid: Tensor, kind: Litera
     count = valid.sum()
     loss = (err.mean(-1) * valid).sum() / count.clamp(min=1)
     return loss, count
+
+
+def sample_steps(mask: Tensor, count: int) -> Tensor:
+    """(B, S) distinct steps of each trajectory, in order, drawn uniformly among its real steps (``mask`` (B, L)
+    True there); S = min(count, L). A trajectory with fewer than S real steps gets all of them and then padded
+    steps, which the loss's valid mask drops."""
+    keys = torch.rand(mask.shape, device=mask.device).masked_fill(~mask.bool(), -1.0)
+    return keys.topk(min(count, mask.size(1)), dim=1).indices.sort(dim=1).values

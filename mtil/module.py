@@ -21,7 +21,7 @@ from torchmetrics import MeanMetric, MeanSquaredError, MeanAbsoluteError
 from mtil import rng
 from mtil.batch import ACTION, LENGTH, MASK, OBS
 from mtil.checkpoints import plain
-from mtil.losses import ChunkPadding, chunk_targets, masked_chunk_loss
+from mtil.losses import ChunkPadding, chunk_targets, masked_chunk_loss, sample_steps
 from mtil.nn.backbone import BackboneConfig
 from mtil.nn.encoders import EncoderConfig
 from mtil.policy import MTILPolicy
@@ -86,12 +86,22 @@ class PolicyModule(L.LightningModule):
 
     # ------------------------------------------------------------------------------------------------- loss
     def model_step(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """Returns (loss, count, predictions, normalised targets, valid mask)."""
-        pred, _ = self.policy(batch[OBS], cached=self.cached_features, mask=batch[MASK])  # (B, L, K, A)
+        """Returns (loss, count, predictions, normalised targets, valid mask), at every step or at the steps
+        ``loss_steps`` draws ((B, S) instead of (B, L))."""
+        steps = self.loss_steps(batch)
+        where = {} if steps is None else {"steps": steps}
+        pred, _ = self.policy(batch[OBS], cached=self.cached_features, mask=batch[MASK], **where)  # (B, L or S, K, A)
         actions = self.policy.normalizer.normalize_action(batch[ACTION])
         targets, valid = chunk_targets(actions, batch[LENGTH], self.policy.chunk_size, self.chunk_padding)
+        if steps is not None:
+            rows = torch.arange(steps.size(0), device=steps.device)[:, None]
+            targets, valid = targets[rows, steps], valid[rows, steps]
         loss, count = masked_chunk_loss(pred, targets, valid, self.loss_kind)
         return loss, count, pred, targets, valid
+
+    def loss_steps(self, batch: dict[str, Any]) -> Tensor | None:
+        """(B, S) steps of each trajectory the loss is taken at, or None: every step."""
+        return None
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         loss, count, *_ = self.model_step(batch)
@@ -223,6 +233,10 @@ class MTILModule(PolicyModule):
     Args:
         obs_spec, action_dim: linked from the data module (``data.obs_spec``, ``data.action_dim``).
         chunk_size, history, backbone, encoder: the policy (see ``MTILPolicy``).
+        sampled_steps: train on this many steps of each trajectory, drawn afresh at random among its real steps
+            for every batch (validation and test take every step). A ``window=k`` history then runs only those
+            steps' windows: k tokens each, so every step costs k times a full history's. None: every step (the
+            paper). With a full history the whole trajectory still runs; only the loss is sampled.
         training: ``PolicyModule``'s arguments (loss, chunk_padding, lr, weight_decay, betas, warmup_steps,
             schedule_steps, min_lr_ratio, cached_features).
     """
@@ -235,12 +249,21 @@ class MTILModule(PolicyModule):
         history: str = "full",
         backbone: BackboneConfig = BackboneConfig(),  # noqa: B008 - a frozen-by-convention config, never mutated
         encoder: EncoderConfig = EncoderConfig(),  # noqa: B008
+        sampled_steps: int | None = None,
         **training: Any,
     ) -> None:
+        if sampled_steps is not None and sampled_steps < 1:
+            raise ValueError(f"model.sampled_steps must be >= 1 (or null: every step), got {sampled_steps}")
         # configs come back as plain dicts when a module is rebuilt from a checkpoint's hyper-parameters; one
         # written before ``norm`` existed trained its backbone's batch norms as they were
         backbone = BackboneConfig(**backbone) if isinstance(backbone, dict) else backbone
         encoder = EncoderConfig(**{"norm": "batch", **encoder}) if isinstance(encoder, dict) else encoder
         # the training arguments (loss, lr, ...) are PolicyModule's; the CLI reads them through **training
         super().__init__(MTILPolicy(obs_spec, action_dim, chunk_size, history, backbone, encoder), **training)
+        self.sampled_steps = sampled_steps
         self.save_hyperparameters()
+
+    def loss_steps(self, batch: dict[str, Any]) -> Tensor | None:
+        if self.sampled_steps is None or not self.training:
+            return None
+        return sample_steps(batch[MASK], self.sampled_steps)

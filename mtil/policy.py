@@ -76,7 +76,7 @@ class MTILPolicy(nn.Module):
         return self.encoder(self.normalizer.normalize_obs(obs), cached=cached, mask=mask)
 
     def forward(self, obs: Mapping[str, Tensor], state: Any = None, cached: Collection[str] = (),
-                mask: Tensor | None = None) -> tuple[Tensor, Any]:
+                mask: Tensor | None = None, steps: Tensor | None = None) -> tuple[Tensor, Any]:
         """Whole trajectories.
 
         Args:
@@ -85,14 +85,20 @@ class MTILPolicy(nn.Module):
             cached: cameras given as their frozen backbone's features (B, L, feature_dim) instead of frames.
             mask: (B, L) True at real steps of a padded batch: the image backbones see only those frames (padded
                 frames cost no compute and cannot reach a real step through batch statistics).
+            steps: (B, S) the only steps whose chunks are wanted (a windowed history runs only their windows).
 
         Returns:
-            chunks: (B, L, K, A) predicted action chunks in *normalised* action units (what the loss compares);
-            the backbone state after the last step.
+            chunks: (B, L, K, A) predicted action chunks in *normalised* action units (what the loss compares),
+            (B, S, K, A) at ``steps``; the backbone state after the last step.
         """
         self.check_obs(obs, lead_dims=2, cached=cached)
         x = self.encode(obs, cached, mask)  # (B, L, d_model)
-        h, state = self.backbone(x, state)  # (B, L, d_model)
+        if steps is not None and self.window is not None:
+            h, state = self.backbone(x, state, steps=steps)  # (B, S, d_model)
+        else:
+            h, state = self.backbone(x, state)  # (B, L, d_model)
+            if steps is not None:
+                h = h[torch.arange(h.size(0), device=h.device)[:, None], steps]
         bsz, seqlen, _ = h.shape
         return self.head(h).view(bsz, seqlen, self.chunk_size, self.action_dim), state
 

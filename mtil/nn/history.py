@@ -30,8 +30,9 @@ class WindowedBackbone(SequenceBackbone):
         p = next(self.backbone.parameters())
         return WindowState(torch.zeros(batch_size, 0, self.d_model, device=device or p.device, dtype=dtype or p.dtype))
 
-    def forward(self, x: Tensor, state: WindowState | None = None) -> tuple[Tensor, WindowState]:
-        """x: (B, L, d_model) -> y: (B, L, d_model), each y[:, t] computed from its own window only."""
+    def forward(self, x: Tensor, state: WindowState | None = None, steps: Tensor | None = None) -> tuple[Tensor, WindowState]:
+        """x: (B, L, d_model) -> y: (B, L, d_model), each y[:, t] computed from its own window only; with
+        ``steps`` (B, S), y: (B, S, d_model) at those steps, and only their windows run."""
         self._check_input(x, 3, "forward")
         bsz, seqlen, d = x.shape
         k = self.window
@@ -43,8 +44,11 @@ class WindowedBackbone(SequenceBackbone):
         if recent.size(1) == 0:  # fresh trajectory: repeat the first encoding
             recent = x[:, :1].expand(bsz, k - 1, d)
         seq = torch.cat([recent.to(x.dtype), x], dim=1)  # (B, k-1+L, d)
-        windows = seq.unfold(1, k, 1).permute(0, 1, 3, 2).reshape(bsz * seqlen, k, d)  # (B*L, k, d)
-        y = self.backbone.outputs(windows)[:, -1].view(bsz, seqlen, d)
+        windows = seq.unfold(1, k, 1)  # (B, L, d, k): the window ending at each step
+        if steps is not None:
+            windows = windows[torch.arange(bsz, device=x.device)[:, None], steps]  # (B, S, d, k)
+        n = windows.size(1)
+        y = self.backbone.outputs(windows.permute(0, 1, 3, 2).reshape(bsz * n, k, d))[:, -1].view(bsz, n, d)
         return y, WindowState(seq[:, seq.size(1) - (k - 1):])
 
     def step(self, x: Tensor, state: WindowState) -> tuple[Tensor, WindowState]:
