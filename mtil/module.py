@@ -24,6 +24,7 @@ from mtil.checkpoints import plain
 from mtil.losses import ChunkPadding, chunk_targets, masked_chunk_loss, sample_steps
 from mtil.nn.backbone import BackboneConfig
 from mtil.nn.encoders import EncoderConfig
+from mtil.nn.history import at_steps
 from mtil.policy import MTILPolicy
 
 MODULE_KEY = "mtil_module"  # checkpoint entry naming the LightningModule class that wrote it
@@ -94,8 +95,7 @@ class PolicyModule(L.LightningModule):
         actions = self.policy.normalizer.normalize_action(batch[ACTION])
         targets, valid = chunk_targets(actions, batch[LENGTH], self.policy.chunk_size, self.chunk_padding)
         if steps is not None:
-            rows = torch.arange(steps.size(0), device=steps.device)[:, None]
-            targets, valid = targets[rows, steps], valid[rows, steps]
+            targets, valid = at_steps(targets, steps), at_steps(valid, steps)
         loss, count = masked_chunk_loss(pred, targets, valid, self.loss_kind)
         return loss, count, pred, targets, valid
 

@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from mtil.nn.backbone import BackboneConfig, SequenceBackbone, build_backbone
 from mtil.nn.encoders import EncoderConfig, ObservationEncoder, mlp
-from mtil.nn.history import WindowedBackbone, parse_history
+from mtil.nn.history import WindowedBackbone, at_steps, parse_history
 from mtil.batch import check_observations
 from mtil.normalize import Normalizer
 
@@ -98,7 +98,7 @@ class MTILPolicy(nn.Module):
         else:
             h, state = self.backbone(x, state)  # (B, L, d_model)
             if steps is not None:
-                h = h[torch.arange(h.size(0), device=h.device)[:, None], steps]
+                h = at_steps(h, steps)
         bsz, seqlen, _ = h.shape
         return self.head(h).view(bsz, seqlen, self.chunk_size, self.action_dim), state
 

@@ -46,7 +46,7 @@ class WindowedBackbone(SequenceBackbone):
         seq = torch.cat([recent.to(x.dtype), x], dim=1)  # (B, k-1+L, d)
         windows = seq.unfold(1, k, 1)  # (B, L, d, k): the window ending at each step
         if steps is not None:
-            windows = windows[torch.arange(bsz, device=x.device)[:, None], steps]  # (B, S, d, k)
+            windows = at_steps(windows, steps)  # (B, S, d, k)
         n = windows.size(1)
         y = self.backbone.outputs(windows.permute(0, 1, 3, 2).reshape(bsz * n, k, d))[:, -1].view(bsz, n, d)
         return y, WindowState(seq[:, seq.size(1) - (k - 1):])
@@ -55,6 +55,11 @@ class WindowedBackbone(SequenceBackbone):
         self._check_input(x, 2, "step")
         y, state = self.forward(x[:, None], state)
         return y[:, 0], state
+
+
+def at_steps(x: Tensor, steps: Tensor) -> Tensor:
+    """x: (B, L, ...) -> (B, S, ...) at ``steps`` (B, S), each row its own steps."""
+    return x[torch.arange(x.size(0), device=x.device)[:, None], steps]
 
 
 def parse_history(history: str) -> int | None:
