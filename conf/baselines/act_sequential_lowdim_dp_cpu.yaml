@@ -8,8 +8,8 @@ trainer:
       init_args:
         every_n_epochs: 0  # 50 rollouts at the end of the fit; python -m mtil evaluate for the kept checkpoint
         episodes: 50
-  # 40 epochs of 122 batches of 256 windows (4.9k steps; the cube's CPU DP: 7k): 1.1 s per step at one thread here,
-  # so ~1.5 h; 100 epochs would be 3.7 h
+  # 40 epochs of 122 batches of 256 windows (4.9k steps; the cube's CPU DP: 7k): 5758 s at one thread beside another
+  # fit (RESULTS §10); 100 epochs paced at 3.7 h
   max_epochs: 40
   logger:
     class_path: mtil.tracking.MTILMLFlowLogger
