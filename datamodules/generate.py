@@ -144,30 +144,34 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
     t0 = time.perf_counter()
     bar = tqdm(total=todo, desc=f"act/{task}", unit="episode")
     index = len(existing)
-    while stats["written"] < todo and stats["attempts"] < max_attempts:
-        demo = generate_demonstration(task, next_seed, tuple(cameras), height, width, ee_env, joint_env)
-        stats["attempts"] += 1
-        if demo.success:
-            lowdim = {"qpos": demo.qpos, "qvel": demo.qvel}
-            if env_state:
-                lowdim["env_state"] = demo.env_state
-            write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
-                          info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward,
-                                "fast_render": fast_render, "script": SCRIPT_VERSION.get(task, 1), **({"roi": roi} if roi else {})},
-                          extra=None if demo.stage is None else {"stage": demo.stage})
-            stats["final_success"] += int(demo.final_reward >= 4)
-            stats["written"] += 1
-            if stats["written"] == 1 and cameras:
-                size = episode_path(out, index).stat().st_size
-                stats["bytes_per_episode"] = size
-                tqdm.write(f"act/{task}: the first episode takes {gigabytes(size)} on disk: about {gigabytes(size * todo)} "
-                           f"for the {todo}")
-            index += 1
-            bar.update(1)
-        elif demo.failure:
-            stats["failures"][demo.failure] = stats["failures"].get(demo.failure, 0) + 1
-        bar.set_postfix(success=f"{stats['written'] / stats['attempts']:.0%}")
-        next_seed += 1
+    try:
+        while stats["written"] < todo and stats["attempts"] < max_attempts:
+            demo = generate_demonstration(task, next_seed, tuple(cameras), height, width, ee_env, joint_env)
+            stats["attempts"] += 1
+            if demo.success:
+                lowdim = {"qpos": demo.qpos, "qvel": demo.qvel}
+                if env_state:
+                    lowdim["env_state"] = demo.env_state
+                write_episode(episode_path(out, index), demo.action, lowdim, demo.images, compression=compression,
+                              info={"seed": next_seed, "task": task, "max_reward": demo.max_reward, "final_reward": demo.final_reward,
+                                    "fast_render": fast_render, "script": SCRIPT_VERSION.get(task, 1), **({"roi": roi} if roi else {})},
+                              extra=None if demo.stage is None else {"stage": demo.stage})
+                stats["final_success"] += int(demo.final_reward >= 4)
+                stats["written"] += 1
+                if stats["written"] == 1 and cameras:
+                    size = episode_path(out, index).stat().st_size
+                    stats["bytes_per_episode"] = size
+                    tqdm.write(f"act/{task}: the first episode takes {gigabytes(size)} on disk: about {gigabytes(size * todo)} "
+                               f"for the {todo}")
+                index += 1
+                bar.update(1)
+            elif demo.failure:
+                stats["failures"][demo.failure] = stats["failures"].get(demo.failure, 0) + 1
+            bar.set_postfix(success=f"{stats['written'] / stats['attempts']:.0%}")
+            next_seed += 1
+    finally:
+        ee_env.close()
+        joint_env.close()
     bar.close()
     stats["seconds"] = time.perf_counter() - t0
     stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import h5py
 import numpy as np
 import pytest
@@ -145,6 +147,7 @@ def test_headless_rollout_of_a_few_steps():
         obs, r, term, trunc, info = env.step(obs["qpos"])
     assert set(info) >= {"success", "final_success", "stage_success"} and not info["success"]
     assert env.render().shape == (240, 320, 3)
+    env.close()
 
 
 def test_bad_input_names_file_and_key(tmp_path):
@@ -203,6 +206,8 @@ def test_region_of_interest_is_the_same_crop_in_generation_and_rollouts(tmp_path
     full, crop = whole.reset(seed=5)[0]["top"], part.reset(seed=5)[0]["top"]
     assert crop.shape == (3, 24, 32) == part.observation_space["top"].shape
     np.testing.assert_array_equal(crop, full[:, 10:34, 20:52])
+    whole.close()
+    part.close()
     with pytest.raises(ValueError, match=r"roi \[40, 0, 24, 32\] must be .* inside the 48x64 frame"):
         AlohaEnv("sim_transfer_cube", cameras=("top",), height=48, width=64, roi=[40, 0, 24, 32])
 
@@ -238,3 +243,24 @@ def test_torch_can_load_triton_after_an_environment_renders():
             "print('stepped', round(p.item(), 4))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "stepped -0.001" in out.stdout, out.stderr[-2000:]
+
+
+def test_closing_an_environment_frees_its_gl_context_before_exit():
+    """A dm_control context left to the garbage collector is freed at interpreter exit, after MuJoCo's own EGL
+    context (robosuite's renderer, ``mujoco.Renderer``) has terminated the display: 'Exception ignored' tracebacks
+    on stderr. ``close()`` frees it while the display is up; a second close does nothing."""
+    import subprocess
+    import sys
+
+    code = ("from mtil.envs.aloha import AlohaEnv\n"
+            "env = AlohaEnv('sim_transfer_cube', cameras=('top',), height=24, width=32)\n"
+            "env.reset(seed=0); env.render()\n"
+            "import mujoco\n"
+            "m = mujoco.MjModel.from_xml_string(\"<mujoco><worldbody><geom size='1'/></worldbody></mujoco>\")\n"
+            "r = mujoco.Renderer(m, 16, 16); r.update_scene(mujoco.MjData(m)); r.render(); r.close()\n"
+            "env.close(); env.close()\n"
+            "print('closed')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "MUJOCO_GL": "egl"})
+    assert out.returncode == 0 and "closed" in out.stdout, out.stderr[-2000:]
+    assert "Exception ignored" not in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]

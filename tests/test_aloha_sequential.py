@@ -58,6 +58,7 @@ def test_stage_detector_on_hand_placed_pegs():
     assert seq.socket_of_state(env.physics, peg_at([-0.18, 0.5, seq.PEG_HALF[2]])) == "none"  # on the table
     # beside socket A's mouth at the right depth but outside the sleeve in y
     assert seq.socket_of_state(env.physics, peg_at(seq.SOCKETS["a"] + [deep + 0.01, 0.06, 0])) == "none"
+    env.close()
 
 
 def test_stage_tracker_keeps_the_order_and_names_the_first_mistake():

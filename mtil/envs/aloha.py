@@ -246,3 +246,11 @@ class AlohaEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         return self.physics.render(height=240, width=320, camera_id="top")
+
+    def close(self) -> None:
+        """Free the simulator and its rendering contexts now, while the EGL display is still up (left to the
+        garbage collector, dm_control frees them at interpreter exit, after MuJoCo may have terminated the
+        display). The environment cannot be stepped after it; a second close does nothing."""
+        if getattr(self, "_env", None) is not None:
+            self._env.physics.free()
+            self._env = None
