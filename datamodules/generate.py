@@ -138,13 +138,13 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
         if compression is None and raw > free:
             raise OSError(f"{out}: {gigabytes(raw)} of uncompressed frames do not fit the {gigabytes(free)} free; "
                           f"compress (--compression gzip), lower --height/--width, or write elsewhere")
-    ee_env = AlohaEnv(task, mode="ee", fast_render=True)  # renders nothing
-    joint_env = AlohaEnv(task, cameras=cameras, height=height, width=width, fast_render=fast_render, roi=roi)
     max_attempts = max_attempts or 3 * todo + 10
-    t0 = time.perf_counter()
-    bar = tqdm(total=todo, desc=f"act/{task}", unit="episode")
-    index = len(existing)
-    try:
+    # the ee environment renders nothing; both are closed on the way out (gymnasium's with), while EGL is still up
+    with AlohaEnv(task, mode="ee", fast_render=True) as ee_env, \
+            AlohaEnv(task, cameras=cameras, height=height, width=width, fast_render=fast_render, roi=roi) as joint_env:
+        t0 = time.perf_counter()
+        bar = tqdm(total=todo, desc=f"act/{task}", unit="episode")
+        index = len(existing)
         while stats["written"] < todo and stats["attempts"] < max_attempts:
             demo = generate_demonstration(task, next_seed, tuple(cameras), height, width, ee_env, joint_env)
             stats["attempts"] += 1
@@ -169,9 +169,6 @@ def generate_act_episodes(task: str, episodes: int, out: str | Path, cameras: Se
                 stats["failures"][demo.failure] = stats["failures"].get(demo.failure, 0) + 1
             bar.set_postfix(success=f"{stats['written'] / stats['attempts']:.0%}")
             next_seed += 1
-    finally:
-        ee_env.close()
-        joint_env.close()
     bar.close()
     stats["seconds"] = time.perf_counter() - t0
     stats["success_rate"] = stats["written"] / max(stats["attempts"], 1)
