@@ -11,15 +11,20 @@ estimate is also the run's tag ``eta_at_start``.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Callable
 from typing import Any
 
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.plugins.precision import Precision
 from lightning.pytorch.utilities import rank_zero_only
 
 from mtil.tracking import mlflow_logger
+
+SLOWER = 2.0  # a reduced precision this many times slower than full precision is worth a hint (timings are noisy)
 
 
 def duration(seconds: float) -> str:
@@ -33,33 +38,47 @@ def duration(seconds: float) -> str:
     return f"{seconds / 86400:.1f} days"
 
 
-def image_cost_note(pl_module: L.LightningModule, datamodule: Any) -> str | None:
+def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Precision | None = None) -> str | None:
     """On a CPU, before the first step: what the image encoders will cost per epoch, from one timed forward pass of
     two blank frames per camera (eval mode, no gradient, no random numbers drawn: the model and the training
-    stream stay as they are; forward + backward is taken as 3x the forward). None without cameras."""
+    stream stay as they are; forward + backward is taken as 3x the forward). Timed under the trainer's
+    ``precision`` (its autocast); under a mixed precision also without the autocast, with a hint when the
+    autocast is the slower (bf16 on a CPU without bf16 instructions). None without cameras."""
     policy = getattr(pl_module, "policy", None)
     images = getattr(getattr(policy, "encoder", None), "images", None)
     if not images:
         return None
     spec = policy.obs_spec
-    seconds = 0.0
-    for key, enc in images.items():
-        was = enc.training
-        enc.eval()
-        frames = torch.zeros(2, *spec[key], dtype=torch.uint8, device=pl_module.device)
-        with torch.no_grad():
-            enc(frames)  # warm-up
-            t0 = time.monotonic()
-            enc(frames)
-            seconds += 3 * (time.monotonic() - t0) / 2  # per step's frame of this camera, forward + backward
-        enc.train(was)
+
+    def per_step(context: Callable[[], Any]) -> float:
+        seconds = 0.0
+        for key, enc in images.items():
+            was = enc.training
+            enc.eval()
+            frames = torch.zeros(2, *spec[key], dtype=torch.uint8, device=pl_module.device)
+            with torch.no_grad(), context():
+                enc(frames)  # warm-up
+                t0 = time.monotonic()
+                enc(frames)
+                seconds += 3 * (time.monotonic() - t0) / 2  # per step's frame of this camera, forward + backward
+            enc.train(was)
+        return seconds
+
+    name = str(precision.precision) if precision is not None else "32-true"
+    seconds = per_step(precision.forward_context if precision is not None else contextlib.nullcontext)
     shape = "x".join(str(d) for d in spec[next(iter(images))][1:])
     n = len(images)
-    text = f"images     ~{seconds:.3g} s of encoder time per time step ({n} camera{'s' if n != 1 else ''}, {shape}, forward + backward estimated)"
+    how = f"forward + backward estimated{'' if name in ('32-true', '32') else ', ' + name}"
+    text = f"images     ~{seconds:.3g} s of encoder time per time step ({n} camera{'s' if n != 1 else ''}, {shape}, {how})"
     lengths = getattr(getattr(datamodule, "train_set", None), "lengths", None)
     if callable(lengths):
         steps = sum(lengths())
         text += f": {steps} time steps per epoch ~ {duration(seconds * steps)} per epoch for the encoders alone"
+    if name.endswith("-mixed"):  # autocast over full-precision weights: the same pass without it is the comparison
+        full = per_step(contextlib.nullcontext)
+        if seconds > SLOWER * full:
+            text += (f"\n           {name} is {seconds / full:.0f}x slower than 32-true for these encoders on "
+                     f"this {pl_module.device.type}: pass --trainer.precision 32-true")
     return text
 
 
@@ -77,7 +96,7 @@ class FitETA(Callback):
         if pl_module.device.type != "cpu" or not trainer.is_global_zero:
             return
         try:
-            note = image_cost_note(pl_module, getattr(trainer, "datamodule", None))
+            note = image_cost_note(pl_module, getattr(trainer, "datamodule", None), trainer.precision_plugin)
         except Exception:  # noqa: BLE001 - an estimate must never stop a fit
             note = None
         if note:
@@ -109,10 +128,11 @@ class FitETA(Callback):
             epochs = trainer.max_epochs if trainer.max_epochs and trainer.max_epochs > 0 else None
             if epochs:
                 left = epochs - trainer.current_epoch
-                total = epoch_s * left
-                if trainer.max_steps and trainer.max_steps > 0:
-                    total = min(total, per_step * max(trainer.max_steps - trainer.global_step, 0))
-                text += f", {left} epoch{'s' if left != 1 else ''} ~ {duration(total)}"
+                total, what = epoch_s * left, f"{left} epoch{'s' if left != 1 else ''}"
+                steps_left = max(trainer.max_steps - trainer.global_step, 0) if trainer.max_steps and trainer.max_steps > 0 else None
+                if steps_left is not None and per_step * steps_left < total:  # trainer.max_steps ends the fit first
+                    total, what = per_step * steps_left, f"{steps_left} step{'s' if steps_left != 1 else ''} to max_steps"
+                text += f", {what} ~ {duration(total)}"
                 self.estimate["seconds_to_finish"] = total
         text += "\n           (training steps only; validation and rollouts come on top)"
         print(text, flush=True)

@@ -5,7 +5,11 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from types import SimpleNamespace
 
+import torch
+
+from callbacks.eta import FitETA
 from conftest import mlflow_client, tiny_fit_args
 from mtil.cli import cli_main
 from mtil.tracking import run_name_for, ui_hint
@@ -44,6 +48,20 @@ def test_a_fit_ends_with_which_run_how_good_and_where(workdir, capsys):
     assert abs(val[step] - float(best.group(1))) < 1e-4, (step, val)
     assert {m.step for m in mlflow_client().get_metric_history(rid, "rollout/success_rate")} == set(val)
     assert min(m.step for m in mlflow_client().get_metric_history(rid, "lr")) >= 1  # after the first optimizer step
+
+
+def test_the_pace_line_counts_to_max_steps_when_that_ends_the_fit_first(capsys):
+    """The ETA of a fit cut by ``trainer.max_steps`` says so, instead of naming epochs it will not run."""
+    trainer = SimpleNamespace(num_training_batches=6, max_epochs=300, current_epoch=0, max_steps=8, global_step=2, loggers=[])
+    eta = FitETA()
+    eta._report(trainer, SimpleNamespace(device=torch.device("cpu")), 389.0, 1)
+    first = capsys.readouterr().out.splitlines()[0]
+    assert re.fullmatch(r"pace       389 s/step on cpu \(\d+ threads?\) over 1 step: an epoch \(6 steps\) ~ 39 min, "
+                        r"6 steps to max_steps ~ 39 min", first), first
+    assert eta.estimate == {"seconds_per_step": 389.0, "seconds_to_finish": 389.0 * 6}
+    trainer.max_steps = -1  # the epochs end it: 300 epochs of 6 steps
+    eta._report(trainer, SimpleNamespace(device=torch.device("cpu")), 389.0, 1)
+    assert capsys.readouterr().out.splitlines()[0].endswith(", 300 epochs ~ 8.1 days")
 
 
 def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):

@@ -3,10 +3,13 @@ train on a padded image batch; robomimic's crop augmentation is random in traini
 
 from __future__ import annotations
 
+import contextlib
 import re
+import time
 
 import pytest
 import torch
+from lightning.pytorch.plugins.precision import MixedPrecision, Precision
 
 from mtil.batch import MASK, pad_trajectories
 from mtil.module import MTILModule
@@ -103,6 +106,27 @@ def test_a_cpu_fit_with_cameras_says_what_the_encoders_cost_before_the_first_ste
     lowdim = MTILModule({"q": [3]}, 2, chunk_size=3, backbone={"d_model": 16, "n_layers": 1, "d_state": 8, "headdim": 8})
     assert image_cost_note(lowdim, Data()) is None
 
+    # timed under the trainer's precision; a mixed precision slower than full precision says so (on a CPU without
+    # bf16 instructions bf16 autocast was 12-14x slower: 389 s per step of the sequential insertion's image config)
+    assert "forward + backward estimated, bf16-mixed)" in image_cost_note(module, Data(), MixedPrecision("bf16-mixed", "cpu"))
+
+    class SlowMixed(Precision):
+        precision = "bf16-mixed"
+
+        @contextlib.contextmanager
+        def forward_context(self):
+            hooks = [enc.register_forward_hook(lambda *_: time.sleep(0.05)) for enc in module.policy.encoder.images.values()]
+            try:
+                yield
+            finally:
+                for hook in hooks:
+                    hook.remove()
+
+    slow = image_cost_note(module, Data(), SlowMixed()).splitlines()
+    assert len(slow) == 2 and re.fullmatch(r" +bf16-mixed is \d+x slower than 32-true for these encoders on this cpu: "
+                                           r"pass --trainer.precision 32-true", slow[1])
+    assert len(image_cost_note(module, Data(), Precision()).splitlines()) == 1  # 32-true: nothing to compare
+
 
 def test_a_padded_image_batch_trains_under_bf16_autocast():
     """``trainer.precision: bf16-mixed`` on a CPU: the masked image features keep autocast's dtype (a float
@@ -121,22 +145,25 @@ def test_a_padded_image_batch_trains_under_bf16_autocast():
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for n, p in module.named_parameters() if "images" in n and p.requires_grad)
 
 
-@pytest.mark.parametrize("config, data, frame", [
-    ("act_cpu.yaml", ["--data.init_args.data_dir", "data/cube96", "--data.init_args.num_episodes", "2"], (3, 96, 128)),
+@pytest.mark.parametrize("config, data, frame, precision", [
+    ("act_cpu.yaml", ["--data.init_args.data_dir", "data/cube96", "--data.init_args.num_episodes", "2"], (3, 96, 128), "bf16-mixed"),
+    # 700-step episodes: its one step in fp32, as the hint at the start of a fit says on a CPU without bf16 instructions
+    ("act_sequential_cpu.yaml", ["--data.init_args.data_dir", "data/seq96", "--data.init_args.num_episodes", "2",
+                                 "--trainer.precision", "32-true"], (3, 96, 128), "32-true"),
     ("robomimic_lift_image.yaml", ["--data.init_args.path", "data/lift_image.hdf5",
-                                   "--data.init_args.generate_episodes", "2"], (3, 84, 84)),
+                                   "--data.init_args.generate_episodes", "2"], (3, 84, 84), "bf16-mixed"),
 ])
-def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, config, data, frame, capsys):
+def test_the_cpu_image_configs_generate_train_a_step_and_roll_out(workdir, config, data, frame, precision, capsys):
     """The image configs sized for a CPU (bf16 autocast, crops, spatial softmax): frames are generated at the
-    training resolution, a step trains, and a rollout runs through the same encoder (the policy refuses frames
-    of another shape)."""
+    training resolution (the configured region of the render), a step trains, and a rollout runs through the same
+    encoder (the policy refuses frames of another shape)."""
     from conftest import REPO
     from mtil.cli import cli_main
 
     cli = cli_main(["fit", "--config", str(REPO / "conf" / config), "--trainer.logger", "false", "--trainer.max_steps", "1",
                     "--trainer.enable_progress_bar", "false", "--trainer.callbacks.episodes", "1",
                     "--trainer.callbacks.max_steps", "3", "--checkpoint.root_dir", "ck", *data])
-    assert cli.trainer.global_step == 1 and cli.trainer.precision == "bf16-mixed"
+    assert cli.trainer.global_step == 1 and cli.trainer.precision == precision
     cameras = {k: tuple(v) for k, v in cli.model.policy.obs_spec.items() if len(v) == 3}
     assert cameras and set(cameras.values()) == {frame}
     rollouts = next(cb for cb in cli.trainer.callbacks if type(cb).__name__ == "RolloutCallback")
