@@ -24,7 +24,7 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from mtil.tracking import mlflow_logger
 
-SLOWER = 2.0  # a reduced precision this many times slower than full precision is worth a hint (timings are noisy)
+SLOWER = 2.0  # a mixed precision this many times slower than full precision is worth a hint (timings are noisy)
 
 
 def duration(seconds: float) -> str:
@@ -64,8 +64,9 @@ def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Pr
             enc.train(was)
         return seconds
 
-    name = str(precision.precision) if precision is not None else "32-true"
-    seconds = per_step(precision.forward_context if precision is not None else contextlib.nullcontext)
+    precision = precision or Precision()  # Lightning's full precision: 32-true, no autocast
+    name = str(precision.precision)
+    seconds = per_step(precision.forward_context)
     shape = "x".join(str(d) for d in spec[next(iter(images))][1:])
     n = len(images)
     how = f"forward + backward estimated{'' if name in ('32-true', '32') else ', ' + name}"
@@ -129,8 +130,8 @@ class FitETA(Callback):
             if epochs:
                 left = epochs - trainer.current_epoch
                 total, what = epoch_s * left, f"{left} epoch{'s' if left != 1 else ''}"
-                steps_left = max(trainer.max_steps - trainer.global_step, 0) if trainer.max_steps and trainer.max_steps > 0 else None
-                if steps_left is not None and per_step * steps_left < total:  # trainer.max_steps ends the fit first
+                steps_left = max(trainer.max_steps - trainer.global_step, 0)
+                if trainer.max_steps > 0 and per_step * steps_left < total:  # trainer.max_steps ends the fit first
                     total, what = per_step * steps_left, f"{steps_left} step{'s' if steps_left != 1 else ''} to max_steps"
                 text += f", {what} ~ {duration(total)}"
                 self.estimate["seconds_to_finish"] = total
