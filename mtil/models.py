@@ -23,9 +23,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from mtil.checkpoints import SAFE_CLASSES, load_checkpoint, resolve_ckpt_path
+from mtil.checkpoints import load_checkpoint, resolve_ckpt_path
 from mtil.files import write_torch
-from mtil.nn.pretrained import skip_pretrained
 
 FLAVOR = "mtil"
 POLICY_FILE = "policy.ckpt"
@@ -85,14 +84,13 @@ def log_policy_model(client: Any, experiment_id: str, run_id: str, ckpt_path: st
     return uri
 
 
-def load_policy(source: str | Path, map_location: str | torch.device = "cpu") -> nn.Module:
+def load_policy(source: str | Path, map_location: str | torch.device = "cpu", **settings: Any) -> nn.Module:
     """The policy (in eval mode) of a checkpoint file, a model folder, ``models:/...``, ``runs:/...`` or an MLflow
-    run id (its last checkpoint). Only weights and plain data are read (``weights_only=True``)."""
-    from mtil.baselines import module_class
+    run id (its last checkpoint). Only weights and plain data are read (``weights_only=True``). ``settings``: the
+    module's inference settings to change, e.g. ``scheduler="ddpm", inference_steps=100`` for Diffusion Policy."""
+    from mtil.baselines import load_module
 
     with tempfile.TemporaryDirectory() as tmp:  # what is fetched from MLflow is read and let go
         path = resolve_ckpt_path(str(source), tmp)
-        ckpt = load_checkpoint(path)
-        with torch.serialization.safe_globals(SAFE_CLASSES), skip_pretrained():  # the state dict holds them
-            module = module_class(ckpt, str(path)).load_from_checkpoint(path, map_location=map_location, weights_only=True)
+        module = load_module(path, load_checkpoint(path), map_location, settings)
     return module.policy.eval()

@@ -42,7 +42,12 @@ class PolicyModule(L.LightningModule):
         min_lr_ratio: the cosine's floor as a fraction of ``lr``.
         cached_features: cameras whose frozen-backbone features the data module serves instead of frames
             (linked from ``data.cached_features``); the module asks the data module to compute them at set-up.
+
+    ``inference_settings`` names the arguments that change only how the trained network is queried at control time,
+    never its weights: what ``python -m mtil evaluate --policy_set key=value`` may change on a checkpoint.
     """
+
+    inference_settings: tuple[str, ...] = ()
 
     def __init__(
         self,

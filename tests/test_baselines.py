@@ -13,7 +13,7 @@ import torch
 
 from conftest import REPO, mlflow_client
 from datamodules.base import WindowDataset, window_loader
-from mtil.baselines import ACTModule, DiffusionModule, module_class
+from mtil.baselines import ACTModule, DiffusionModule, load_module, module_class
 from mtil.baselines.act import ACTPolicy
 from mtil.baselines.diffusion import EMA, DiffusionPolicy
 from mtil.batch import ACTION, ACTION_VALID, INDEX, MASK, OBS, STEP, TRAJECTORY, WindowSpec, collate_windows
@@ -255,6 +255,29 @@ def test_policy_swap_in_a_config_trains_and_evaluates_from_the_cli(workdir, conf
     assert summary["completed"] == 3 and summary["errors"] == 0
     expected = "chunk" if config == "memory_dp.yaml" else "temporal"
     assert summary["aggregation"]["mode"] == expected
+    assert summary["policy_overrides"] == {}
+    # an inference setting changed on the command line: Diffusion Policy's sampler (the same weights)
+    ddpm = ["--policy_set", "scheduler=ddpm", "--policy_set", "inference_steps=4"]
+    evaluate = ["evaluate", "--ckpt_path", str(best), "--episodes", "2", "--no_mlflow"]
+    if config == "memory_dp.yaml":
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        trained = load_module(best, ckpt)
+        module = load_module(best, ckpt, settings={"scheduler": "ddpm", "inference_steps": 4})
+        assert isinstance(trained.policy.sampler, DDIMScheduler) and trained.policy.inference_steps == 10
+        assert isinstance(module.policy.sampler, DDPMScheduler) and module.policy.inference_steps == 4
+        assert all(torch.equal(a, b) for a, b in zip(trained.state_dict().values(), module.state_dict().values()))
+        summary = main([*evaluate, *ddpm, "--output", "ddpm.json"]) or \
+            __import__("json").loads(Path("ddpm.json").read_text())
+        assert summary["completed"] == 2 and summary["policy_overrides"] == {"scheduler": "ddpm", "inference_steps": 4}
+        for bad, says in (("horizon=8", "not an inference setting of DiffusionModule: 'horizon' (it has: scheduler, inference_steps)"),
+                          ("inference_steps=1000", "inference_steps=1000 must be in [1, train_steps=100]"),
+                          ("scheduler=euler", "scheduler must be 'ddpm' or 'ddim'")):
+            with pytest.raises(SystemExit, match=__import__("re").escape(says)):
+                main([*evaluate, "--policy_set", bad])
+    else:  # ACT has no setting that leaves its weights valid
+        with pytest.raises(SystemExit, match=r"not an inference setting of ACTModule: 'inference_steps', 'scheduler' \(it has: none\)"):
+            main([*evaluate, *ddpm])
 
 
 def test_compare_runs_resumes_and_prints_the_paper_table(workdir):

@@ -6,11 +6,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
+
+import torch
 
 from mtil.baselines.act import ACTModule, ACTPolicy
 from mtil.baselines.diffusion import DiffusionModule, DiffusionPolicy
+from mtil.checkpoints import SAFE_CLASSES
 from mtil.module import MODULE_KEY, MTILModule, PolicyModule
+from mtil.nn.pretrained import skip_pretrained
 
 MODULES: dict[str, type[PolicyModule]] = {
     "mtil.module.MTILModule": MTILModule,
@@ -27,4 +33,25 @@ def module_class(checkpoint: dict[str, Any], where: str = "checkpoint") -> type[
     return MODULES[name]
 
 
-__all__ = ["ACTModule", "ACTPolicy", "DiffusionModule", "DiffusionPolicy", "MODULES", "module_class"]
+def load_module(path: str | Path, checkpoint: dict[str, Any], map_location: Any = "cpu",
+                settings: Mapping[str, Any] | None = None) -> PolicyModule:
+    """The module saved in the checkpoint file ``path`` (``checkpoint``: that file as ``load_checkpoint`` read it),
+    loaded with ``weights_only=True`` and without fetching pretrained backbone weights (the state dict holds them).
+    ``settings`` replace some of the class's ``inference_settings`` (e.g. Diffusion Policy's sampler); any other
+    name is refused, since the weights were trained for the rest."""
+    cls = module_class(checkpoint, str(path))
+    settings = dict(settings or {})
+    unknown = sorted(set(settings) - set(cls.inference_settings))
+    if unknown:
+        has = ", ".join(cls.inference_settings) or "none"
+        raise ValueError(f"{path}: not an inference setting of {cls.__name__}: {', '.join(map(repr, unknown))} (it has: {has})")
+    with torch.serialization.safe_globals(SAFE_CLASSES), skip_pretrained():
+        try:
+            return cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, **settings)
+        except (TypeError, ValueError) as e:
+            if not settings:
+                raise
+            raise ValueError(f"{path} with {settings}: {e}") from e
+
+
+__all__ = ["ACTModule", "ACTPolicy", "DiffusionModule", "DiffusionPolicy", "MODULES", "load_module", "module_class"]

@@ -184,6 +184,8 @@ class DiffusionModule(WindowModule):
     1e-6, betas (0.95, 0.999), cosine after 500 warm-up steps, as Diffusion Policy).
     """
 
+    inference_settings = ("scheduler", "inference_steps")  # the reverse process; the network is the same
+
     def __init__(self, obs_spec: dict[str, list[int]], action_dim: int, obs_steps: int = 2, horizon: int = 16,
                  n_action_steps: int = 8, down_dims: list[int] | None = None, kernel: int = 5, groups: int = 8,
                  step_dim: int = 256, train_steps: int = 100, scheduler: str = "ddpm", inference_steps: int = 100,

@@ -1,8 +1,10 @@
 """``python -m mtil evaluate``: closed-loop rollouts of a checkpoint outside training.
 
 The environment is rebuilt from the data module recorded in the checkpoint (``--set key=value`` overrides its
-arguments, e.g. ``--set delay=40``); the policy carries its own normalisation. Prints a summary with a 95%
-confidence interval, writes it as JSON (``--output``), and logs it to MLflow as a child of the training run.
+arguments, e.g. ``--set delay=40``); the policy carries its own normalisation, and ``--policy_set key=value``
+changes one of its inference settings (Diffusion Policy's sampler: ``--policy_set scheduler=ddpm --policy_set
+inference_steps=100``). Prints a summary with a 95% confidence interval, writes it as JSON (``--output``), and logs
+it to MLflow as a child of the training run.
 """
 
 from __future__ import annotations
@@ -15,25 +17,23 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-import torch
 import yaml
 
 from datamodules.base import instantiate
-from mtil.checkpoints import SAFE_CLASSES, load_checkpoint, resolve_ckpt_path
+from mtil.checkpoints import load_checkpoint, resolve_ckpt_path
 from mtil.files import write_json
-from mtil.nn.pretrained import skip_pretrained
-from mtil.baselines import module_class
+from mtil.baselines import load_module
 from mtil.rollout import control_aggregation, episode_seeds, run_episodes_parallel, summarize
 from mtil.tracking import CKPT_RUN_KEY, resolve_tracking_uri, ui_hint
 from mtil.verbs.config import namespace_spec, verb_config
 from mtil.video import write_video
 
 
-def parse_sets(pairs: list[str]) -> dict[str, Any]:
+def parse_sets(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
     out = {}
     for pair in pairs:
         if "=" not in pair:
-            raise SystemExit(f"error: --set expects key=value, got {pair!r}")
+            raise SystemExit(f"error: {flag} expects key=value, got {pair!r}")
         k, v = pair.split("=", 1)
         out[k] = yaml.safe_load(v)
     return out
@@ -54,19 +54,24 @@ def arguments(parser: Any) -> None:
     parser.add_argument("--timeout_s", type=float, default=3600.0)
     parser.add_argument("--video", action="store_true", help="record the first episode")
     parser.add_argument("--no_mlflow", action="store_true", help="do not log to MLflow")
+    # read before parsing (split_argv); listed here for --help
+    parser.add_argument("--set", type=Optional[str], default=None, metavar="KEY=VALUE",
+                        help="change an argument of the checkpoint's data module (repeatable), e.g. delay=40")
+    parser.add_argument("--policy_set", type=Optional[str], default=None, metavar="KEY=VALUE",
+                        help="change an inference setting of the policy (repeatable), e.g. inference_steps=100")
 
 
-def split_argv(argv: list[str]) -> tuple[list[str], list[str], dict[str, str]]:
-    """(the other arguments, the ``--set`` pairs, {"ckpt_path", "checkpoint_root"} as given): the checkpoint has to
-    be read before the config is parsed, since its data module is the config's base."""
-    rest, sets, found = [], [], {"checkpoint_root": "checkpoints"}
+def split_argv(argv: list[str]) -> tuple[list[str], dict[str, list[str]], dict[str, str]]:
+    """(the other arguments, the ``--set`` and ``--policy_set`` pairs, {"ckpt_path", "checkpoint_root"} as given):
+    the checkpoint has to be read before the config is parsed, since its data module is the config's base."""
+    rest, sets, found = [], {"--set": [], "--policy_set": []}, {"checkpoint_root": "checkpoints"}
     it = iter(argv)
     for a in it:
         name, eq, value = a.partition("=")
-        if name in ("--set", "--ckpt_path", "--checkpoint_root"):
+        if name in ("--set", "--policy_set", "--ckpt_path", "--checkpoint_root"):
             value = value if eq else next(it, "")
-            if name == "--set":
-                sets.append(value)
+            if name in sets:
+                sets[name].append(value)
             else:
                 found[name[2:]] = value
         else:
@@ -110,7 +115,8 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, vide
     rid = run.info.run_id
     agg = summary["aggregation"]
     for k, v in {"episodes": args.episodes, "seed": args.seed, "aggregation": agg["mode"], "m": agg["m"],
-                 "query_every": agg["query_every"], "overrides": json.dumps(summary["overrides"])}.items():
+                 "query_every": agg["query_every"], "overrides": json.dumps(summary["overrides"]),
+                 "policy_overrides": json.dumps(summary["policy_overrides"])}.items():
         client.log_param(rid, k, str(v))
     client.log_metric(rid, "eval/errors", summary["errors"])
     client.log_metric(rid, "eval/completed", summary["completed"])
@@ -137,7 +143,8 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, vide
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     rest, set_pairs, given = split_argv(list(argv or []))
-    overrides = parse_sets(set_pairs)
+    overrides = parse_sets(set_pairs["--set"])
+    policy_overrides = parse_sets(set_pairs["--policy_set"], "--policy_set")
     ckpt, pre = None, ["--checkpoint_root", given["checkpoint_root"]]
     if given.get("ckpt_path") and "--print_config" not in rest:
         path = resolve_ckpt_path(given["ckpt_path"], given["checkpoint_root"])
@@ -153,9 +160,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     factory = dm.env_factory()
     if factory is None:
         raise SystemExit(f"error: {type(dm).__name__} (from {path}) has no simulator to evaluate in")
-    # refused above if unsafe; pretrained backbone weights are not fetched: the checkpoint's state dict has them
-    with torch.serialization.safe_globals(SAFE_CLASSES), skip_pretrained():
-        module = module_class(ckpt, str(path)).load_from_checkpoint(path, map_location="cpu", weights_only=True)
+    try:  # refused above if unsafe
+        module = load_module(path, ckpt, "cpu", policy_overrides)
+    except ValueError as e:
+        if not policy_overrides:
+            raise
+        raise SystemExit(f"error: --policy_set: {e}") from None
     agg = control_aggregation(module.policy)  # the policy's own, with what the command line gives on top
     if args.aggregation:  # a mode given here brings its own query_every (default K)
         agg = replace(agg, mode=args.aggregation, query_every=args.query_every)
@@ -170,7 +180,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     summary = summarize(results)
     summary.update({"checkpoint": str(path), "seconds": time.monotonic() - t0, "seed": args.seed,
-                    "aggregation": vars(agg), "data_module": type(dm).__name__, "overrides": overrides})
+                    "aggregation": vars(agg), "data_module": type(dm).__name__, "overrides": overrides,
+                    "policy_overrides": policy_overrides})
     print(describe_summary(path, summary))
     with tempfile.TemporaryDirectory() as tmp:
         video = None
