@@ -12,6 +12,10 @@ from its ``last.ckpt`` (``--ckpt_path last``). The command of every run is print
 run in this process, importing the checkout's code as they go: to keep editing the checkout during a long
 comparison, run it from a clone (``git clone . ../bench_code && python ../bench_code/benchmarks/compare.py ...``).
 
+``--policy_set key=value`` (repeatable) evaluates each run's kept checkpoint once more with a policy's inference
+settings changed (``evaluate --policy_set``; e.g. Diffusion Policy's ``scheduler=ddpm`` and ``inference_steps=100``):
+a run trained before is evaluated, not trained again, and its row is a method of its own in the table.
+
     python benchmarks/compare.py --tasks memory_cue memory_sequence [--methods ...] [--seeds 100 200 300]
     python benchmarks/compare.py --table_from bench_compare/runs.jsonl
 """
@@ -28,6 +32,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -129,15 +134,25 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     return max(centre - half, 0.0), min(centre + half, 1.0)
 
 
+def label(row: dict) -> str:
+    """The table's name for a row: its method, with the inference settings it was evaluated with, if any."""
+    settings = row.get("policy_overrides") or {}
+    return row["method"] + (f" ({', '.join(f'{k}={v}' for k, v in settings.items())})" if settings else "")
+
+
+def labels(rows: list[dict]) -> list[tuple[str, str]]:
+    """(label, method) of every kind of row, in the order of ``METHODS``."""
+    return sorted({(label(r), r["method"]) for r in rows}, key=lambda lm: (list(METHODS).index(lm[1]), lm[0]))
+
+
 def table(rows: list[dict]) -> str:
     tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
-    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     out = ["| method | history | " + " | ".join(tasks) + " | train time / run |",
            "|---|---|" + "---:|" * (len(tasks) + 1)]
-    for m in methods:
+    for name, m in labels(rows):
         cells, times = [], []
         for t in tasks:
-            got = [r for r in rows if r["method"] == m and r["task"] == t]
+            got = [r for r in rows if label(r) == name and r["task"] == t]
             if not got:
                 cells.append("—")
                 continue
@@ -150,7 +165,7 @@ def table(rows: list[dict]) -> str:
             peaks = [r["peak_memory_gb"] for r in got if r.get("peak_memory_gb")]
             memory = f", peak {max(peaks):.1f} GB" if peaks else ""
             times.append((f"{statistics.mean(whole):.0f} s" if whole else "—") + memory)
-        out.append(f"| {m} | {METHODS[m][0]} | " + " | ".join(cells) + f" | {'; '.join(times)} |")
+        out.append(f"| {name} | {METHODS[m][0]} | " + " | ".join(cells) + f" | {'; '.join(times)} |")
     return "\n".join(out)
 
 
@@ -164,8 +179,8 @@ def stage_table(rows: list[dict], task: str) -> str:
     out = [f"{task}: stage success (reached in order), mean ± std over seeds",
            "| method | history | " + " | ".join(f"stage {i + 1}" for i in range(n_stages)) + " | overall | most common failure |",
            "|---|---|" + "---:|" * (n_stages + 1) + "---|"]
-    for m in [m for m in METHODS if any(r["method"] == m for r in got)]:
-        runs = [r for r in got if r["method"] == m]
+    for name, m in labels(got):
+        runs = [r for r in got if label(r) == name]
         cells = []
         for vals in [[r["stage_success"][i] for r in runs] for i in range(n_stages)] + [[r["success"] for r in runs]]:
             sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
@@ -176,8 +191,26 @@ def stage_table(rows: list[dict], task: str) -> str:
                 reasons[reason] = reasons.get(reason, 0) + n
         worst = max(reasons.items(), key=lambda kv: kv[1]) if reasons else None
         cells.append(f"{worst[0]} ({worst[1]} of {sum(r['completed'] for r in runs)})" if worst else "—")
-        out.append(f"| {m} (n={len(runs)}) | {METHODS[m][0]} | " + " | ".join(cells) + " |")
+        out.append(f"| {name} (n={len(runs)}) | {METHODS[m][0]} | " + " | ".join(cells) + " |")
     return "\n".join(out)
+
+
+def evaluated(evaluate: Any, row: dict, tag: str, episodes: int, settings: dict, log: Path) -> dict:
+    """``row`` (a run's method, task, seed, fit and kept checkpoint) with the results of ``python -m mtil evaluate``
+    on its checkpoint over ``episodes`` rollouts from episode seed 0, ``settings`` its ``--policy_set``; appended
+    to ``log``."""
+    eval_argv = ["--ckpt_path", row["checkpoint"], "--episodes", str(episodes), "--seed", "0", "--output", f"eval/{tag}.json"]
+    eval_argv += [x for k, v in settings.items() for x in ("--policy_set", f"{k}={v}")]
+    print(f"  python -m mtil evaluate {shlex.join(eval_argv)}", flush=True)
+    summary = evaluate(eval_argv)
+    row = {**row, "success": summary["success_rate"],
+           "successes": sum(1 for e in summary["episodes_detail"] if e["success"] and not e["error"]),
+           "completed": summary["completed"], "errors": summary["errors"], "stage_success": summary["stage_success"],
+           "failures": summary.get("failures", {}), "policy_overrides": settings, "eval_s": round(summary["seconds"], 1),
+           "evaluate": ["python", "-m", "mtil", "evaluate", *eval_argv]}
+    with log.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+    return row
 
 
 def main() -> None:
@@ -189,6 +222,9 @@ def main() -> None:
     p.add_argument("--workdir", default="bench_compare")
     p.add_argument("--quick", nargs=argparse.REMAINDER, default=[],
                    help="extra fit arguments for every run (e.g. --trainer.max_epochs 2 for a smoke test); last")
+    p.add_argument("--policy_set", action="append", default=[], metavar="KEY=VALUE",
+                   help="also evaluate every run's kept checkpoint with this inference setting (repeatable), e.g. "
+                        "scheduler=ddpm; runs trained before are evaluated, not trained again")
     p.add_argument("--table_from", help="print the table of a runs.jsonl and exit")
     args = p.parse_args()
     if args.table_from:
@@ -204,11 +240,12 @@ def main() -> None:
     from callbacks.memory import PeakMemory
     from mtil.checkpoints import newest_run
     from mtil.verbs.config import cli_main
-    from mtil.verbs.evaluate import main as evaluate
+    from mtil.verbs.evaluate import main as evaluate, parse_sets
 
+    settings = parse_sets(args.policy_set, "--policy_set")
     log = work / "runs.jsonl"
     done = [json.loads(x) for x in log.read_text().splitlines() if x.strip()] if log.exists() else []
-    finished = {(r["method"], r["task"], r["seed"]) for r in done}
+    finished = {(r["method"], r["task"], r["seed"]) for r in done if not r.get("policy_overrides")}
     todo = [(m, t, s) for t in args.tasks for m in args.methods for s in args.seeds if t in METHODS[m][1]]
     parent = parent_run(work, args.tasks, args.methods, args.seeds)
     print(f"compare: {len(todo)} runs ({len([x for x in todo if x in finished])} already done) in {work}; "
@@ -230,23 +267,29 @@ def main() -> None:
         ckpt = cli.trainer.checkpoint_callback
         meter = next((cb for cb in cli.trainer.callbacks if isinstance(cb, PeakMemory)), None)
         best = ckpt.last_model_path if task in FINAL_CHECKPOINT else ckpt.best_model_path
-        eval_argv = ["--ckpt_path", best, "--episodes", str(args.episodes), "--seed", "0", "--output", f"eval/{tag}.json"]
-        print(f"  python -m mtil evaluate {shlex.join(eval_argv)}", flush=True)
-        summary = evaluate(eval_argv)
-        row = {"method": method, "task": task, "seed": seed, "success": summary["success_rate"],
-               "successes": sum(1 for e in summary["episodes_detail"] if e["success"] and not e["error"]),
-               "completed": summary["completed"], "errors": summary["errors"], "stage_success": summary["stage_success"],
-               "failures": summary.get("failures", {}),
-               "train_s": train_s, "peak_memory_gb": round(meter.peak_bytes / 1e9, 2) if meter else None, "resumed": "--ckpt_path" in argv, "checkpoint": best, "fit": ["python", "-m", "mtil", *argv],
-               "evaluate": ["python", "-m", "mtil", "evaluate", *eval_argv]}
-        with log.open("a") as f:
-            f.write(json.dumps(row) + "\n")
+        row = evaluated(evaluate, {"method": method, "task": task, "seed": seed, "train_s": train_s,
+                                   "peak_memory_gb": round(meter.peak_bytes / 1e9, 2) if meter else None,
+                                   "resumed": "--ckpt_path" in argv, "checkpoint": best,
+                                   "fit": ["python", "-m", "mtil", *argv]}, tag, args.episodes, {}, log)
         done.append(row)
         n_run += 1
         per = (time.monotonic() - t_start) / n_run
-        print(f"  success {summary['success_rate']:.1%}, trained in {train_s:.0f} s; "
+        print(f"  success {row['success']:.1%}, trained in {train_s:.0f} s; "
               f"elapsed {time.monotonic() - t_start:.0f} s, ETA {per * (len(remaining) - i - 1):.0f} s", flush=True)
-    ran = [r for r in done if (r["method"], r["task"], r["seed"]) in set(todo)]
+    if settings:  # the kept checkpoints once more, with the inference settings changed
+        again = [r for r in done if (r["method"], r["task"], r["seed"]) in set(todo) and not r.get("policy_overrides")
+                 and not any(o.get("policy_overrides") == settings and (o["method"], o["task"], o["seed"]) ==
+                             (r["method"], r["task"], r["seed"]) for o in done)]
+        for i, base in enumerate(again):
+            print(f"\n[{i + 1}/{len(again)}] {label({**base, 'policy_overrides': settings})} on {base['task']}, "
+                  f"seed {base['seed']}: the kept checkpoint of the run above, evaluated again", flush=True)
+            tag = f"{base['task']}-{SLUG[base['method']]}-s{base['seed']}-" + "-".join(f"{k}{v}" for k, v in settings.items())
+            keep = ("method", "task", "seed", "train_s", "peak_memory_gb", "resumed", "checkpoint", "fit")
+            row = evaluated(evaluate, {k: base.get(k) for k in keep}, tag, args.episodes, settings, log)
+            done.append(row)
+            print(f"  success {row['success']:.1%}", flush=True)
+    ran = [r for r in done if (r["method"], r["task"], r["seed"]) in set(todo)
+           and r.get("policy_overrides", {}) in ({}, settings)]
     print("\n" + table(ran))
     for task in [t for t in args.tasks if any(len(r.get("stage_success") or []) > 1 for r in ran if r["task"] == t)]:
         print("\n" + stage_table(ran, task))

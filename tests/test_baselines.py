@@ -298,6 +298,30 @@ def test_compare_runs_resumes_and_prints_the_paper_table(workdir):
     assert len((workdir / "cmp" / "runs.jsonl").read_text().splitlines()) == 1
 
 
+def test_compare_evaluates_kept_checkpoints_again_with_policy_settings(workdir):
+    """--policy_set: the run is trained once, its kept checkpoint evaluated with and without the setting, and the
+    two are separate rows of the table; a second call finds both done."""
+    import json
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, str(REPO / "benchmarks" / "compare.py"), "--tasks", "memory_cue", "--methods", "Diffusion Policy",
+           "--seeds", "100", "--episodes", "2", "--workdir", str(workdir / "cmp"), "--policy_set", "inference_steps=3",
+           "--quick", "--trainer.max_epochs", "1", "--data.init_args.num_episodes", "12", "--data.init_args.delay", "4",
+           "--data.init_args.data_dir", str(workdir / "cue")]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    plain, again = [json.loads(x) for x in (workdir / "cmp" / "runs.jsonl").read_text().splitlines()]
+    assert plain["policy_overrides"] == {} and again["policy_overrides"] == {"inference_steps": 3}
+    assert again["checkpoint"] == plain["checkpoint"] and again["fit"] == plain["fit"] and again["completed"] == 2
+    assert again["evaluate"][-2:] == ["--policy_set", "inference_steps=3"]
+    assert first.stdout.count("\n  python -m mtil fit ") == 1
+    assert "| Diffusion Policy | 2 |" in first.stdout and "| Diffusion Policy (inference_steps=3) | 2 |" in first.stdout
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0 and "(1 already done)" in second.stdout and "evaluated again" not in second.stdout
+    assert len((workdir / "cmp" / "runs.jsonl").read_text().splitlines()) == 2
+
+
 def test_every_compare_run_names_configs_that_exist():
     """Each (method, task) of benchmarks/compare.py points at config files in conf/ (a typo would surface only
     hours into a comparison)."""
