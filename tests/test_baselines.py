@@ -267,9 +267,12 @@ def test_policy_swap_in_a_config_trains_and_evaluates_from_the_cli(workdir, conf
         assert isinstance(trained.policy.sampler, DDIMScheduler) and trained.policy.inference_steps == 10
         assert isinstance(module.policy.sampler, DDPMScheduler) and module.policy.inference_steps == 4
         assert all(torch.equal(a, b) for a, b in zip(trained.state_dict().values(), module.state_dict().values()))
-        summary = main([*evaluate, *ddpm, "--output", "ddpm.json"]) or \
+        summary = main([*evaluate[:-1], *ddpm, "--output", "ddpm.json"]) or \
             __import__("json").loads(Path("ddpm.json").read_text())
         assert summary["completed"] == 2 and summary["policy_overrides"] == {"scheduler": "ddpm", "inference_steps": 4}
+        run = mlflow_client().get_run(summary["mlflow_run_id"])  # the MLflow run says which sampler it used
+        assert run.info.run_name == f"evaluate-{best.stem}-scheduler=ddpm-inference_steps=4"
+        assert run.data.params["policy_overrides"] == '{"scheduler": "ddpm", "inference_steps": 4}'
         for bad, says in (("horizon=8", "not an inference setting of DiffusionModule: 'horizon' (it has: scheduler, inference_steps)"),
                           ("inference_steps=1000", "inference_steps=1000 must be in [1, train_steps=100]"),
                           ("scheduler=euler", "scheduler must be 'ddpm' or 'ddim'")):

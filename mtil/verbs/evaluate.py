@@ -111,7 +111,8 @@ def log_to_mlflow(ckpt: dict[str, Any], summary: dict[str, Any], args: Any, vide
     tags = {"mtil.kind": "evaluate", "mtil.checkpoint": str(args.ckpt_path)}
     if parent:
         tags["mlflow.parentRunId"] = parent
-    run = client.create_run(exp_id, run_name=f"evaluate-{Path(args.ckpt_path).stem}", tags=tags)
+    settings = "".join(f"-{k}={v}" for k, v in summary["policy_overrides"].items())  # told apart in the run list
+    run = client.create_run(exp_id, run_name=f"evaluate-{Path(args.ckpt_path).stem}{settings}", tags=tags)
     rid = run.info.run_id
     agg = summary["aggregation"]
     for k, v in {"episodes": args.episodes, "seed": args.seed, "aggregation": agg["mode"], "m": agg["m"],
