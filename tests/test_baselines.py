@@ -284,26 +284,9 @@ def test_policy_swap_in_a_config_trains_and_evaluates_from_the_cli(workdir, conf
 
 
 def test_compare_runs_resumes_and_prints_the_paper_table(workdir):
-    """benchmarks/compare.py end to end at smoke size: a finished run is read back, not trained again."""
-    import subprocess
-    import sys
-
-    cmd = [sys.executable, str(REPO / "benchmarks" / "compare.py"), "--tasks", "memory_cue", "--methods", "ACT",
-           "--seeds", "100", "--episodes", "2", "--workdir", str(workdir / "cmp"), "--quick", "--trainer.max_epochs", "1",
-           "--data.init_args.num_episodes", "12", "--data.init_args.delay", "4", "--data.init_args.data_dir", str(workdir / "cue")]
-    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert first.returncode == 0, first.stderr[-2000:]
-    assert "| ACT | 1 |" in first.stdout and "python -m mtil evaluate --ckpt_path" in first.stdout
-    rows = (workdir / "cmp" / "runs.jsonl").read_text().splitlines()
-    assert len(rows) == 1 and __import__("json").loads(rows[0])["completed"] == 2
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and "(1 already done)" in again.stdout and "[1/" not in again.stdout
-    assert len((workdir / "cmp" / "runs.jsonl").read_text().splitlines()) == 1
-
-
-def test_compare_evaluates_kept_checkpoints_again_with_policy_settings(workdir):
-    """--policy_set: the run is trained once, its kept checkpoint evaluated with and without the setting, and the
-    two are separate rows of the table; a second call finds both done."""
+    """benchmarks/compare.py end to end at smoke size: the run is trained once and its kept checkpoint evaluated
+    with and without ``--policy_set`` (two rows, two lines of the table); a second call reads both back and
+    trains nothing."""
     import json
     import subprocess
     import sys
@@ -316,12 +299,14 @@ def test_compare_evaluates_kept_checkpoints_again_with_policy_settings(workdir):
     assert first.returncode == 0, first.stderr[-2000:]
     plain, again = [json.loads(x) for x in (workdir / "cmp" / "runs.jsonl").read_text().splitlines()]
     assert plain["policy_overrides"] == {} and again["policy_overrides"] == {"inference_steps": 3}
-    assert again["checkpoint"] == plain["checkpoint"] and again["fit"] == plain["fit"] and again["completed"] == 2
+    assert plain["completed"] == 2 and again["completed"] == 2
+    assert again["checkpoint"] == plain["checkpoint"] and again["fit"] == plain["fit"]
     assert again["evaluate"][-2:] == ["--policy_set", "inference_steps=3"]
-    assert first.stdout.count("\n  python -m mtil fit ") == 1
+    assert first.stdout.count("\n  python -m mtil fit ") == 1 and "python -m mtil evaluate --ckpt_path" in first.stdout
     assert "| Diffusion Policy | 2 |" in first.stdout and "| Diffusion Policy (inference_steps=3) | 2 |" in first.stdout
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert second.returncode == 0 and "(1 already done)" in second.stdout and "evaluated again" not in second.stdout
+    assert second.returncode == 0 and "(1 already done)" in second.stdout
+    assert "[1/" not in second.stdout and "evaluated again" not in second.stdout
     assert len((workdir / "cmp" / "runs.jsonl").read_text().splitlines()) == 2
 
 
