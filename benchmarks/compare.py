@@ -276,10 +276,10 @@ def main() -> None:
         per = (time.monotonic() - t_start) / n_run
         print(f"  success {row['success']:.1%}, trained in {train_s:.0f} s; "
               f"elapsed {time.monotonic() - t_start:.0f} s, ETA {per * (len(remaining) - i - 1):.0f} s", flush=True)
+    key, wanted = (lambda r: (r["method"], r["task"], r["seed"])), set(todo)
     if settings:  # the kept checkpoints once more, with the inference settings changed
-        again = [r for r in done if (r["method"], r["task"], r["seed"]) in set(todo) and not r.get("policy_overrides")
-                 and not any(o.get("policy_overrides") == settings and (o["method"], o["task"], o["seed"]) ==
-                             (r["method"], r["task"], r["seed"]) for o in done)]
+        with_settings = {key(r) for r in done if r.get("policy_overrides") == settings}
+        again = [r for r in done if key(r) in wanted - with_settings and not r.get("policy_overrides")]
         for i, base in enumerate(again):
             print(f"\n[{i + 1}/{len(again)}] {label({**base, 'policy_overrides': settings})} on {base['task']}, "
                   f"seed {base['seed']}: the kept checkpoint of the run above, evaluated again", flush=True)
@@ -288,8 +288,7 @@ def main() -> None:
             row = evaluated(evaluate, {k: base.get(k) for k in keep}, tag, args.episodes, settings, log)
             done.append(row)
             print(f"  success {row['success']:.1%}", flush=True)
-    ran = [r for r in done if (r["method"], r["task"], r["seed"]) in set(todo)
-           and r.get("policy_overrides", {}) in ({}, settings)]
+    ran = [r for r in done if key(r) in wanted and r.get("policy_overrides", {}) in ({}, settings)]
     print("\n" + table(ran))
     for task in [t for t in args.tasks if any(len(r.get("stage_success") or []) > 1 for r in ran if r["task"] == t)]:
         print("\n" + stage_table(ran, task))
