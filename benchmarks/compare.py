@@ -17,7 +17,7 @@ settings changed (``evaluate --policy_set``; e.g. Diffusion Policy's ``scheduler
 a run trained before is evaluated, not trained again, and its row is a method of its own in the table.
 
     python benchmarks/compare.py --tasks memory_cue memory_sequence [--methods ...] [--seeds 100 200 300]
-    python benchmarks/compare.py --table_from bench_compare/runs.jsonl
+    python benchmarks/compare.py --table_from bench_compare/runs.jsonl [more/runs.jsonl ...]
 """
 
 from __future__ import annotations
@@ -213,6 +213,30 @@ def evaluated(evaluate: Any, row: dict, tag: str, episodes: int, settings: dict,
     return row
 
 
+def read_runs(files: list[str]) -> list[dict]:
+    """The rows of every ``runs.jsonl`` in ``files``, pooled. A run (its label, task and seed) held twice would be
+    counted twice in the table, so that stops with the files and line numbers of both."""
+    rows, seen = [], {}
+    for name in files:
+        path = Path(name)
+        if not path.is_file():
+            raise SystemExit(f"{path}: no such file")
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                key = (label(row), row["task"], row["seed"])
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                raise SystemExit(f"{path}:{n}: not a compare.py run ({type(e).__name__}: {e})") from None
+            if key in seen:
+                raise SystemExit(f"{key[0]} on {key[1]}, seed {key[2]}, is in both {seen[key]} and "
+                                 f"{path}:{n}; keep one of them")
+            seen[key] = f"{path}:{n}"
+            rows.append(row)
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["memory_cue", "memory_sequence"], choices=TASKS)
@@ -225,10 +249,11 @@ def main() -> None:
     p.add_argument("--policy_set", action="append", default=[], metavar="KEY=VALUE",
                    help="also evaluate every run's kept checkpoint with this inference setting (repeatable), e.g. "
                         "scheduler=ddpm; runs trained before are evaluated, not trained again")
-    p.add_argument("--table_from", help="print the table of a runs.jsonl and exit")
+    p.add_argument("--table_from", nargs="+", metavar="RUNS_JSONL",
+                   help="print the table of one or more runs.jsonl files (rows pooled) and exit")
     args = p.parse_args()
     if args.table_from:
-        rows = [json.loads(x) for x in Path(args.table_from).read_text().splitlines() if x.strip()]
+        rows = read_runs(args.table_from)
         print(table(rows))
         for task in sorted({r["task"] for r in rows if len(r.get("stage_success") or []) > 1}):
             print("\n" + stage_table(rows, task))
@@ -244,7 +269,7 @@ def main() -> None:
 
     settings = parse_sets(args.policy_set, "--policy_set")
     log = work / "runs.jsonl"
-    done = [json.loads(x) for x in log.read_text().splitlines() if x.strip()] if log.exists() else []
+    done = read_runs([str(log)]) if log.exists() else []
     finished = {(r["method"], r["task"], r["seed"]) for r in done if not r.get("policy_overrides")}
     todo = [(m, t, s) for t in args.tasks for m in args.methods for s in args.seeds if t in METHODS[m][1]]
     parent = parent_run(work, args.tasks, args.methods, args.seeds)

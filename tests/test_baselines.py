@@ -310,14 +310,45 @@ def test_compare_runs_resumes_and_prints_the_paper_table(workdir):
     assert len((workdir / "cmp" / "runs.jsonl").read_text().splitlines()) == 2
 
 
-def test_every_compare_run_names_configs_that_exist():
-    """Each (method, task) of benchmarks/compare.py points at config files in conf/ (a typo would surface only
-    hours into a comparison)."""
+def compare_script():
+    """benchmarks/compare.py as a module (it is a script, not part of the package)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("compare", REPO / "benchmarks" / "compare.py")
     compare = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(compare)
+    return compare
+
+
+def test_compare_table_pools_several_files_and_refuses_a_run_held_twice(tmp_path):
+    """``--table_from A B`` pools the rows of both files into one table; the same (method, settings, task, seed) in
+    two files would be counted twice, so it stops naming both lines; a line that is not a run names its line."""
+    import json
+
+    compare = compare_script()
+    run = {"method": "ACT", "task": "memory_cue", "seed": 100, "success": 0.5, "successes": 1, "completed": 2,
+           "train_s": 10.0, "policy_overrides": {}}
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    a.write_text(json.dumps(run) + "\n")
+    b.write_text(json.dumps({**run, "seed": 200, "success": 1.0, "successes": 2}) + "\n\n"
+                 + json.dumps({**run, "policy_overrides": {"query_every": 4}}) + "\n")
+    rows = compare.read_runs([str(a), str(b)])
+    assert [(r["seed"], r["policy_overrides"]) for r in rows] == [(100, {}), (200, {}), (100, {"query_every": 4})]
+    assert "| ACT | 1 | 75.0% ± 35.4 (n=2; CI 30–95%) |" in compare.table(rows)
+    b.write_text(b.read_text() + json.dumps({**run, "success": 0.0}) + "\n")
+    with pytest.raises(SystemExit, match=rf"ACT on memory_cue, seed 100, is in both {a}:1 and {b}:4"):
+        compare.read_runs([str(a), str(b)])
+    a.write_text('{"method": "ACT", "task": "memory_cue"}\n')
+    with pytest.raises(SystemExit, match=rf"{a}:1: not a compare.py run \(KeyError"):
+        compare.read_runs([str(a)])
+    with pytest.raises(SystemExit, match="nowhere.jsonl: no such file"):
+        compare.read_runs([str(tmp_path / "nowhere.jsonl")])
+
+
+def test_every_compare_run_names_configs_that_exist():
+    """Each (method, task) of benchmarks/compare.py points at config files in conf/ (a typo would surface only
+    hours into a comparison)."""
+    compare = compare_script()
     missing = [(m, t, f) for m, (_, tasks) in compare.METHODS.items() for t, argv in tasks.items()
                for f in argv if f.endswith(".yaml") and not (REPO / "conf" / f).is_file()]
     assert not missing, missing
