@@ -38,20 +38,24 @@ def test_generation_writes_acts_layout(generated):
     assert generate_act_episodes("sim_transfer_cube", 1, out, ("top",), 48, 64)["written"] == 0
 
 
-def test_frames_are_compressed_by_default_and_read_as_acts_loader_reads_them(generated, tmp_path, capsys):
-    out, _ = generated
-    plain = tmp_path / "plain"
-    generate_act_episodes("sim_transfer_cube", 1, plain, ("top",), 48, 64, compression=None)
+def test_frames_are_compressed_by_default_and_read_as_acts_loader_reads_them(tmp_path, capsys):
+    # the same episode written twice, with the default compression and without (fast_render: a quarter of the
+    # rendering time, and compression does not depend on how the frames were lit)
+    gz_dir, plain = tmp_path / "gzip", tmp_path / "plain"
+    generate_act_episodes("sim_transfer_cube", 1, gz_dir, ("top",), 48, 64, fast_render=True)
+    generate_act_episodes("sim_transfer_cube", 1, plain, ("top",), 48, 64, compression=None, fast_render=True)
     said = capsys.readouterr().out
+    assert "1 episodes x 400 steps x 1 camera(s) at 48x64: 4 MB of frames uncompressed, written gzip" in said
     assert "1 episodes x 400 steps x 1 camera(s) at 48x64: 4 MB of frames uncompressed, written uncompressed" in said
-    with h5py.File(out / "episode_0.hdf5", "r") as f, h5py.File(plain / "episode_0.hdf5", "r") as g:
+    with h5py.File(gz_dir / "episode_0.hdf5", "r") as f, h5py.File(plain / "episode_0.hdf5", "r") as g:
         zipped, raw = f["/observations/images/top"], g["/observations/images/top"]
         assert zipped.compression == "gzip" and raw.compression is None
         # ACT's EpisodicDataset reads one frame as root[f'/observations/images/{cam}'][start_ts]
         for t in (0, 137, 399):
             np.testing.assert_array_equal(zipped[t], raw[t])
         np.testing.assert_array_equal(f["action"][()], g["action"][()])
-    assert (out / "episode_0.hdf5").stat().st_size < 0.7 * (plain / "episode_0.hdf5").stat().st_size
+        assert f["/observations/images/top"][()].std() > 5  # a rendered scene, not a blank buffer
+    assert (gz_dir / "episode_0.hdf5").stat().st_size < 0.7 * (plain / "episode_0.hdf5").stat().st_size
 
 
 # ACT's scripted_policy.py (PickAndTransferPolicy, InsertionPolicy), read as constants: the waypoint times and

@@ -20,7 +20,7 @@ import torch
 from conftest import REPO, mlflow_client, tiny_fit_args
 from mtil.checkpoints import load_checkpoint
 from mtil.files import atomic_write_bytes
-from mtil.cli import cli_main
+from mtil.cli import cli_main, main
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -119,13 +119,16 @@ def crafted_checkpoint(path: Path, marker: Path) -> Path:
 
 
 def test_crafted_checkpoint_never_runs_its_payload(workdir):
+    """fit (as a user runs it, in its own process), validate and evaluate (in this one, where the payload's class
+    is importable, so an unsafe load would surely run it) refuse the file, as does evaluate fetching it by run id."""
     marker = workdir / "PWNED"
     bad = crafted_checkpoint(workdir / "evil.ckpt", marker)
-    for verb in (["fit", *tiny_fit_args()[1:]], ["validate", *tiny_fit_args()[1:]]):
-        done = mtil([*verb, "--ckpt_path", str(bad)], workdir)
-        assert done.returncode != 0 and "refused" in done.stderr, done.stderr[-1500:]
-    done = mtil(["evaluate", "--ckpt_path", str(bad), "--episodes", "1", "--no_mlflow"], workdir)
-    assert done.returncode != 0 and "refused" in done.stderr, done.stderr[-1500:]
+    done = mtil(["fit", *tiny_fit_args()[1:], "--ckpt_path", str(bad)], workdir)
+    assert done.returncode != 0 and f"{bad}: refused: loading it would run code" in done.stderr, done.stderr[-1500:]
+    for argv in (["validate", *tiny_fit_args()[1:], "--ckpt_path", str(bad)],
+                 ["evaluate", "--ckpt_path", str(bad), "--episodes", "1", "--no_mlflow"]):
+        with pytest.raises(ValueError, match=f"{re.escape(str(bad))}: refused: loading it would run code"):
+            main(argv)
     # planted as a run's artifact in the tracking store and fetched by run id
     import mlflow
 
@@ -138,9 +141,8 @@ def test_crafted_checkpoint_never_runs_its_payload(workdir):
     from mtil.tracking import checkpoint_artifact_dir
 
     client.log_artifact(rid, str(staged), checkpoint_artifact_dir("last.ckpt"))  # where fit's logger puts it
-    done = mtil(["evaluate", "--ckpt_path", rid, "--episodes", "1", "--no_mlflow"], workdir,
-                {"MLFLOW_TRACKING_URI": f"sqlite:///{workdir}/mlflow.db"})
-    assert done.returncode != 0 and "refused" in done.stderr, done.stderr[-1500:]
+    with pytest.raises(ValueError, match=": refused: loading it would run code"):
+        main(["evaluate", "--ckpt_path", rid, "--episodes", "1", "--no_mlflow"])
     assert not (workdir / "checkpoints" / rid / "last.ckpt").exists()  # not kept where a resume would take it
     assert not marker.exists()
     assert mlflow.__version__  # the store was really used
