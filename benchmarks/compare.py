@@ -164,7 +164,8 @@ def table(rows: list[dict]) -> str:
             whole = [r["train_s"] for r in got if not r.get("resumed", "--ckpt_path" in r.get("fit", []))]  # a resumed fit's time is only its last part
             peaks = [r["peak_memory_gb"] for r in got if r.get("peak_memory_gb")]
             memory = f", peak {max(peaks):.1f} GB" if peaks else ""
-            times.append((f"{statistics.mean(whole):.0f} s" if whole else "—") + memory)
+            named = f"{t}: " if len(tasks) > 1 else ""  # which task each time is of, in a table of several
+            times.append(named + (f"{statistics.mean(whole):.0f} s" if whole else "—") + memory)
         out.append(f"| {name} | {METHODS[m][0]} | " + " | ".join(cells) + f" | {'; '.join(times)} |")
     return "\n".join(out)
 

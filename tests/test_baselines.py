@@ -331,12 +331,14 @@ def test_compare_table_pools_several_files_and_refuses_a_run_held_twice(tmp_path
     a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
     a.write_text(json.dumps(run) + "\n")
     b.write_text(json.dumps({**run, "seed": 200, "success": 1.0, "successes": 2}) + "\n\n"
-                 + json.dumps({**run, "policy_overrides": {"query_every": 4}}) + "\n")
+                 + json.dumps({**run, "policy_overrides": {"query_every": 4}}) + "\n"
+                 + json.dumps({**run, "task": "memory_sequence", "train_s": 30.0}) + "\n")
     rows = compare.read_runs([str(a), str(b)])
-    assert [(r["seed"], r["policy_overrides"]) for r in rows] == [(100, {}), (200, {}), (100, {"query_every": 4})]
-    assert "| ACT | 1 | 75.0% ± 35.4 (n=2; CI 30–95%) |" in compare.table(rows)
+    assert [(r["seed"], r["policy_overrides"]) for r in rows] == [(100, {}), (200, {}), (100, {"query_every": 4}), (100, {})]
+    # two tasks: each time says which task it is of
+    assert "| ACT | 1 | 75.0% ± 35.4 (n=2; CI 30–95%) | 50.0% ± 0.0 (n=1; CI 9–91%) | memory_cue: 10 s; memory_sequence: 30 s |" in compare.table(rows)
     b.write_text(b.read_text() + json.dumps({**run, "success": 0.0}) + "\n")
-    with pytest.raises(SystemExit, match=rf"ACT on memory_cue, seed 100, is in both {a}:1 and {b}:4"):
+    with pytest.raises(SystemExit, match=rf"ACT on memory_cue, seed 100, is in both {a}:1 and {b}:5"):
         compare.read_runs([str(a), str(b)])
     a.write_text('{"method": "ACT", "task": "memory_cue"}\n')
     with pytest.raises(SystemExit, match=rf"{a}:1: not a compare.py run \(KeyError"):
