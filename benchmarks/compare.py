@@ -209,8 +209,9 @@ def evaluated(evaluate: Any, row: dict, tag: str, episodes: int, settings: dict,
            "completed": summary["completed"], "errors": summary["errors"], "stage_success": summary["stage_success"],
            "failures": summary.get("failures", {}), "policy_overrides": settings, "eval_s": round(summary["seconds"], 1),
            "evaluate": ["python", "-m", "mtil", "evaluate", *eval_argv]}
-    with log.open("a") as f:
-        f.write(json.dumps(row) + "\n")
+    from mtil.files import append_line
+
+    append_line(log, json.dumps(row))
     return row
 
 

@@ -48,6 +48,7 @@ def main() -> None:
     os.chdir(work)
     sys.path.insert(0, str(REPO))
     from mtil.cli import cli_main
+    from mtil.files import append_line
     from mtil.verbs.evaluate import main as evaluate
 
     results: dict[tuple[str, str], list[tuple[float, float]]] = {}
@@ -74,9 +75,8 @@ def main() -> None:
                 summary = evaluate(["--ckpt_path", best, "--episodes", str(args.episodes), "--seed", "0",
                                     "--output", f"eval/{tag}.json"])
                 results.setdefault((variant, name), []).append((summary["success_rate"], train_s))
-                with log.open("a") as f:
-                    f.write(json.dumps({"variant": variant, "config": name, "seed": seed, "success": summary["success_rate"],
-                                        "stage_success": summary["stage_success"], "train_s": train_s}) + "\n")
+                append_line(log, json.dumps({"variant": variant, "config": name, "seed": seed, "success": summary["success_rate"],
+                                             "stage_success": summary["stage_success"], "train_s": train_s}))
                 print(f"[{tag}] success {summary['success_rate']:.2f}, trained in {train_s:.0f} s", flush=True)
 
     table(results, [], args)

@@ -47,6 +47,18 @@ def write_json(path: str | Path, data: Any) -> Path:
     return atomic_write_bytes(path, json.dumps(data, indent=1).encode())
 
 
+def append_line(path: str | Path, line: str) -> Path:
+    """``line`` added at the end of the text file ``path`` (created if missing), atomically: the whole file is
+    written again beside it and renamed over it, so a crash leaves either the old lines or all of them, never
+    half a line (an append with ``open("a")`` can, and on some filesystems is not atomic at all). For the small
+    logs of a benchmark (a line per run), not for large files."""
+    path = Path(path)
+    old = path.read_bytes() if path.exists() else b""
+    if old and not old.endswith(b"\n"):
+        old += b"\n"
+    return atomic_write_bytes(path, old + line.rstrip("\n").encode() + b"\n")
+
+
 def write_torch(path: str | Path, obj: Any) -> Path:
     """``torch.save(obj)`` at ``path``, atomically."""
     import torch

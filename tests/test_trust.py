@@ -19,7 +19,7 @@ import torch
 
 from conftest import REPO, mlflow_client, tiny_fit_args
 from mtil.checkpoints import load_checkpoint
-from mtil.files import atomic_write_bytes
+from mtil.files import append_line, atomic_write_bytes
 from mtil.cli import cli_main, main
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -68,6 +68,27 @@ def test_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch
         atomic_write_bytes(target, b"new")
     monkeypatch.undo()
     assert target.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]
+
+
+def test_appended_line_is_all_or_nothing(tmp_path, monkeypatch):
+    """A benchmark's ``runs.jsonl`` grows a line at a time: a failed write leaves the lines before it, and a file
+    whose last line lost its newline gets one before the next line (never two runs on one line)."""
+    log = tmp_path / "runs.jsonl"
+    append_line(log, '{"seed": 100}')
+    append_line(log, '{"seed": 200}\n')
+    assert log.read_text() == '{"seed": 100}\n{"seed": 200}\n'
+
+    def full_disk(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        append_line(log, '{"seed": 300}')
+    monkeypatch.undo()
+    assert log.read_text() == '{"seed": 100}\n{"seed": 200}\n' and [p.name for p in tmp_path.iterdir()] == ["runs.jsonl"]
+    log.write_text('{"seed": 100}')  # written by hand, or by an older version, without the final newline
+    append_line(log, '{"seed": 300}')
+    assert log.read_text().splitlines() == ['{"seed": 100}', '{"seed": 300}']
 
 
 def test_kill_during_the_checkpoint_write_with_tmpdir_on_tmpfs_resumes(workdir):
