@@ -67,6 +67,11 @@ def tree_memory(proc: psutil.Process, shmem_base: int | None = None) -> tuple[in
     memory created meanwhile would count too. Elsewhere: the processes' PSS or RSS."""
     total, n = 0, 0
     for p in [proc, *proc.children(recursive=True)]:
+        try:
+            if p.status() == psutil.STATUS_ZOMBIE:
+                continue  # ended, not yet reaped: it holds no memory, and is not a process that runs
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
         anon = _pss_anon_kb(p.pid)
         try:
             if anon is None:

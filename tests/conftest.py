@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless simulator rendering, before any MuJoCo import
@@ -18,10 +19,25 @@ def _seed_and_threads() -> None:
     torch.manual_seed(0)
 
 
+@pytest.fixture(scope="session")
+def store_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One embedded MLflow store, made by the code a fit runs (``prepare_store``), for ``workdir`` to copy: creating
+    one runs MLflow's schema migrations, 1-3 s on this machine, in every test that fits otherwise."""
+    from mtil.tracking import prepare_store
+
+    db = tmp_path_factory.mktemp("store") / "mlflow.db"
+    prepare_store(f"sqlite:///{db}")
+    return db
+
+
 @pytest.fixture
-def workdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+def workdir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, request: pytest.FixtureRequest) -> Path:
+    """The test's own directory as the working directory, holding an empty MLflow store (``./mlflow.db``, the
+    default) unless the test is marked ``fresh_store``: then the store is made by the run, as on a user's first."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    if request.node.get_closest_marker("fresh_store") is None:
+        shutil.copyfile(request.getfixturevalue("store_template"), tmp_path / "mlflow.db")
     return tmp_path
 
 

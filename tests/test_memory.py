@@ -31,6 +31,18 @@ def test_a_childs_allocation_is_in_the_peak_and_released_memory_is_not_current()
     assert "this process and 1 child process, anonymous + shared memory" in meter.summary()
 
 
+def test_a_child_that_ended_unreaped_is_not_counted():
+    """A zombie (ended, not yet waited for) holds no memory and runs nothing: the tree is this process alone."""
+    alone = tree_memory(psutil.Process())[1]
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 60
+    while psutil.Process(child.pid).status() != psutil.STATUS_ZOMBIE and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert psutil.Process(child.pid).status() == psutil.STATUS_ZOMBIE
+    assert tree_memory(psutil.Process())[1] == alone
+    child.wait()
+
+
 def test_the_main_peak_is_the_kernels_and_never_below_what_is_resident_now():
     assert main_peak_rss() >= psutil.Process().memory_info().rss * 0.99
     assert PeakMemory().summary() is None  # nothing sampled, nothing said

@@ -96,6 +96,19 @@ def test_a_dying_worker_is_reported_with_its_exit_status(fake):
         RemoteEnv(fake, python="/nonexistent/python")
 
 
+def test_a_worker_that_cannot_make_the_environment_is_ended_and_reaped():
+    import gc
+
+    import psutil
+
+    before = {p.pid for p in psutil.Process().children()}
+    with pytest.raises(RuntimeError, match="No module named 'no_such_module_xyz'"):
+        RemoteEnv("no_such_module_xyz:Env")
+    gc.collect()
+    left = [(p.pid, p.status()) for p in psutil.Process().children() if p.pid not in before]
+    assert not left, left  # neither running nor a zombie: a later memory reading of the tree would count it
+
+
 def test_a_silent_worker_times_out_and_is_killed(fake):
     env = RemoteEnv(fake, {"hang_at": 1}, timeout_s=1.0)
     env.reset(seed=0)

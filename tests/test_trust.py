@@ -343,6 +343,7 @@ def test_nan_validation_loss_stops_the_run():
 
 
 # ---------------------------------------------------------------------------------------------- 9. MLflow
+@pytest.mark.fresh_store
 def test_two_fits_on_one_fresh_store_both_run_with_their_own_names(workdir):
     from datamodules.memory import MemoryDataModule
 
@@ -358,6 +359,7 @@ def test_two_fits_on_one_fresh_store_both_run_with_their_own_names(workdir):
     assert len(names) == 2 and len(set(names)) == 2
 
 
+@pytest.mark.fresh_store
 def test_store_of_an_older_schema_stops_with_the_upgrade_command(workdir):
     import sqlite3
 

@@ -73,7 +73,12 @@ class RemoteEnv(gym.Env):
                                          env={**os.environ, **(env or {})})
         except OSError as e:
             raise EnvWorkerDied(f"cannot start the environment worker {cmd[0]!r}: {e}") from e
-        hello = self._receive()
+        try:
+            hello = self._receive()
+        except BaseException:  # a worker that could not make the environment: ended and reaped, not left a zombie
+            self.kill()
+            self._stderr.close()
+            raise
         self.observation_space = build_space(hello.get("observation_space"))
         self.action_space = build_space(hello.get("action_space"))
         self.horizon = hello.get("horizon")
@@ -134,7 +139,7 @@ class RemoteEnv(gym.Env):
     def kill(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
-            self.proc.wait(timeout=10)
+        self.proc.wait(timeout=10)  # reaped even when it had ended on its own
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -149,6 +154,7 @@ class RemoteEnv(gym.Env):
         proc = getattr(self, "proc", None)
         if proc is not None and proc.poll() is None:
             proc.kill()
+            proc.wait(timeout=10)
 
 
 @dataclass(frozen=True)
