@@ -70,10 +70,7 @@ def tree_memory(proc: psutil.Process, shmem_base: int | None = None) -> tuple[in
         try:
             if p.status() == psutil.STATUS_ZOMBIE:
                 continue  # ended, not yet reaped: it holds no memory, and is not a process that runs
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-        anon = _pss_anon_kb(p.pid)
-        try:
+            anon = _pss_anon_kb(p.pid)
             if anon is None:
                 info = p.memory_full_info()
                 anon = getattr(info, "pss", info.rss) // 1024

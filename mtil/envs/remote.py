@@ -151,10 +151,8 @@ class RemoteEnv(gym.Env):
         self._stderr.close()
 
     def __del__(self) -> None:
-        proc = getattr(self, "proc", None)
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
+        if getattr(self, "proc", None) is not None:  # None: the worker never started
+            self.kill()
 
 
 @dataclass(frozen=True)
