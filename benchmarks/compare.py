@@ -159,8 +159,11 @@ def table(rows: list[dict]) -> str:
             rates = [r["success"] for r in got]
             k, n = sum(r["successes"] for r in got), sum(r["completed"] for r in got)
             lo, hi = wilson(k, n)
-            sd = statistics.stdev(rates) if len(rates) > 1 else 0.0
-            cells.append(f"{100 * statistics.mean(rates):.1f}% ± {100 * sd:.1f} (n={len(rates)}; CI {100 * lo:.0f}–{100 * hi:.0f}%)")
+            ci = f"CI {100 * lo:.0f}–{100 * hi:.0f}%"
+            if len(rates) > 1:
+                cells.append(f"{100 * statistics.mean(rates):.1f}% ± {100 * statistics.stdev(rates):.1f} (n={len(rates)}; {ci})")
+            else:  # one seed has no spread to report: say which seed it is
+                cells.append(f"{100 * rates[0]:.1f}% (n=1: seed {got[0]['seed']}; {ci})")
             whole = [r["train_s"] for r in got if not r.get("resumed", "--ckpt_path" in r.get("fit", []))]  # a resumed fit's time is only its last part
             peaks = [r["peak_memory_gb"] for r in got if r.get("peak_memory_gb")]
             memory = f", peak {max(peaks):.1f} GB" if peaks else ""
@@ -184,8 +187,8 @@ def stage_table(rows: list[dict], task: str) -> str:
         runs = [r for r in got if label(r) == name]
         cells = []
         for vals in [[r["stage_success"][i] for r in runs] for i in range(n_stages)] + [[r["success"] for r in runs]]:
-            sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
-            cells.append(f"{100 * statistics.mean(vals):.0f}% ± {100 * sd:.0f}")
+            spread = f" ± {100 * statistics.stdev(vals):.0f}" if len(vals) > 1 else ""  # the row's name says n=1
+            cells.append(f"{100 * statistics.mean(vals):.0f}%{spread}")
         reasons: dict[str, int] = {}
         for r in runs:
             for reason, n in (r.get("failures") or {}).items():

@@ -336,7 +336,7 @@ def test_compare_table_pools_several_files_and_refuses_a_run_held_twice(tmp_path
     rows = compare.read_runs([str(a), str(b)])
     assert [(r["seed"], r["policy_overrides"]) for r in rows] == [(100, {}), (200, {}), (100, {"query_every": 4}), (100, {})]
     # two tasks: each time says which task it is of
-    assert "| ACT | 1 | 75.0% ± 35.4 (n=2; CI 30–95%) | 50.0% ± 0.0 (n=1; CI 9–91%) | memory_cue: 10 s; memory_sequence: 30 s |" in compare.table(rows)
+    assert "| ACT | 1 | 75.0% ± 35.4 (n=2; CI 30–95%) | 50.0% (n=1: seed 100; CI 9–91%) | memory_cue: 10 s; memory_sequence: 30 s |" in compare.table(rows)
     b.write_text(b.read_text() + json.dumps({**run, "success": 0.0}) + "\n")
     with pytest.raises(SystemExit, match=rf"ACT on memory_cue, seed 100, is in both {a}:1 and {b}:5"):
         compare.read_runs([str(a), str(b)])
@@ -401,3 +401,17 @@ def test_baselines_on_robomimic_train_with_mlflow_logging(workdir, config, data)
     assert cli.trainer.global_step == 1
     run = mlflow_client().get_run(cli.trainer.logger.run_id)
     assert run.data.params["data.path"] == "data/lift.hdf5" and run.info.status == "FINISHED"
+
+
+def test_stage_table_gives_a_spread_only_over_several_seeds():
+    """The stage table: mean ± std over seeds for each stage and overall; one seed has no spread, so none is shown
+    (its row says n=1); the most common failure pools the seeds' counts."""
+    compare = compare_script()
+    run = {"method": "ACT", "task": "robomimic_square", "seed": 100, "success": 0.5, "successes": 1, "completed": 2,
+           "train_s": 10.0, "policy_overrides": {}, "stage_success": [1.0, 0.5], "failures": {"stage 2 not reached": 1}}
+    one = compare.stage_table([run], "robomimic_square")
+    assert "| ACT (n=1) | 1 | 100% | 50% | 50% | stage 2 not reached (1 of 2) |" in one, one
+    two = compare.stage_table([run, {**run, "seed": 200, "stage_success": [0.5, 0.0], "success": 0.0,
+                                      "successes": 0, "failures": {"stage 1 not reached": 1, "stage 2 not reached": 1}}],
+                              "robomimic_square")
+    assert "| ACT (n=2) | 1 | 75% ± 35 | 25% ± 35 | 25% ± 35 | stage 2 not reached (2 of 4) |" in two, two
