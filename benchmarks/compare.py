@@ -159,11 +159,10 @@ def table(rows: list[dict]) -> str:
             rates = [r["success"] for r in got]
             k, n = sum(r["successes"] for r in got), sum(r["completed"] for r in got)
             lo, hi = wilson(k, n)
-            ci = f"CI {100 * lo:.0f}–{100 * hi:.0f}%"
-            if len(rates) > 1:
-                cells.append(f"{100 * statistics.mean(rates):.1f}% ± {100 * statistics.stdev(rates):.1f} (n={len(rates)}; {ci})")
-            else:  # one seed has no spread to report: say which seed it is
-                cells.append(f"{100 * rates[0]:.1f}% (n=1: seed {got[0]['seed']}; {ci})")
+            several = len(rates) > 1  # one seed has no spread to report: say which seed it is instead
+            spread = f" ± {100 * statistics.stdev(rates):.1f}" if several else ""
+            count = f"n={len(rates)}" if several else f"n=1: seed {got[0]['seed']}"
+            cells.append(f"{100 * statistics.mean(rates):.1f}%{spread} ({count}; CI {100 * lo:.0f}–{100 * hi:.0f}%)")
             whole = [r["train_s"] for r in got if not r.get("resumed", "--ckpt_path" in r.get("fit", []))]  # a resumed fit's time is only its last part
             peaks = [r["peak_memory_gb"] for r in got if r.get("peak_memory_gb")]
             memory = f", peak {max(peaks):.1f} GB" if peaks else ""
