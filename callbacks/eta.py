@@ -12,6 +12,7 @@ estimate is also the run's tag ``eta_at_start``.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +25,7 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from mtil.tracking import mlflow_logger
 
+FRAMES = 8  # frames per timed pass of each camera's encoder
 SLOWER = 2.0  # a mixed precision this many times slower than full precision is worth a hint (timings are noisy)
 
 
@@ -39,9 +41,10 @@ def duration(seconds: float) -> str:
 
 
 def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Precision | None = None) -> str | None:
-    """On a CPU, before the first step: what the image encoders will cost per epoch, from one timed forward pass of
-    two blank frames per camera (eval mode, no gradient, no random numbers drawn: the model and the training
-    stream stay as they are; forward + backward is taken as 3x the forward). Timed under the trainer's
+    """On a CPU, before the first step: what the image encoders will cost per epoch, from the fastest of three timed
+    forward passes of ``FRAMES`` blank frames per camera (eval mode, no gradient, no random numbers drawn: the
+    model and the training stream stay as they are; forward + backward is taken as 3x the forward). Two frames
+    were too few: per-call overhead hid that bf16 autocast halves the encoder's time on a CPU with bf16 instructions. Timed under the trainer's
     ``precision`` (its autocast); under a mixed precision also without the autocast, with a hint when the
     autocast is the slower (bf16 on a CPU without bf16 instructions). None without cameras."""
     policy = getattr(pl_module, "policy", None)
@@ -55,12 +58,15 @@ def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Pr
         for key, enc in images.items():
             was = enc.training
             enc.eval()
-            frames = torch.zeros(2, *spec[key], dtype=torch.uint8, device=pl_module.device)
+            frames = torch.zeros(FRAMES, *spec[key], dtype=torch.uint8, device=pl_module.device)
             with torch.no_grad(), context():
                 enc(frames)  # warm-up
-                t0 = time.monotonic()
-                enc(frames)
-                seconds += 3 * (time.monotonic() - t0) / 2  # per step's frame of this camera, forward + backward
+                best = math.inf
+                for _ in range(3):  # the fastest of three: a shared CPU makes single passes noisy
+                    t0 = time.monotonic()
+                    enc(frames)
+                    best = min(best, time.monotonic() - t0)
+            seconds += 3 * best / FRAMES  # per step's frame of this camera, forward + backward
             enc.train(was)
         return seconds
 
@@ -85,12 +91,16 @@ def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Pr
 
 class FitETA(Callback):
     """Times training steps after the first ``skip`` (which pay for warm-up): ``steps`` of them, or as many as
-    ``max_wait_s`` allows (at least one), then prints the estimate."""
+    ``max_wait_s`` allows (at least one), then prints the estimate. Validation, rollouts and checkpoints between
+    two steps are left out of the timing (an epoch shorter than the timed steps would otherwise count them)."""
 
     def __init__(self, steps: int = 5, skip: int = 1, max_wait_s: float = 60.0) -> None:
+        if skip < 1:
+            raise ValueError(f"FitETA: skip={skip} must be >= 1 (a step is timed from the end of the one before)")
         self.steps, self.skip, self.max_wait_s = steps, skip, max_wait_s
         self._seen = 0
-        self._t0: float | None = None
+        self._last: float | None = None  # the end of the last timed interval: a step, or a pause between steps
+        self._spent = 0.0
         self.estimate: dict[str, Any] | None = None
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -108,12 +118,25 @@ class FitETA(Callback):
         if self.estimate is not None:
             return
         self._seen += 1
-        if self._seen == self.skip:
-            self._t0 = time.monotonic()
-        elif self._t0 is not None:
-            timed, spent = self._seen - self.skip, time.monotonic() - self._t0
-            if timed >= self.steps or spent >= self.max_wait_s:  # slow steps: say it after a minute
-                self._report(trainer, pl_module, spent / timed, timed)
+        now = time.monotonic()
+        if self._last is not None:
+            self._spent += now - self._last
+        if self._seen >= self.skip:
+            self._last = now
+        timed = self._seen - self.skip
+        if timed > 0 and (timed >= self.steps or self._spent >= self.max_wait_s):  # slow steps: say it after a minute
+            self._report(trainer, pl_module, self._spent / timed, timed)
+
+    def _resume_timing(self) -> None:
+        """What ran since the last step (validation, rollouts, checkpoints) is not a training step's time."""
+        if self._last is not None and self.estimate is None:
+            self._last = time.monotonic()
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._resume_timing()
+
+    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._resume_timing()
 
     @rank_zero_only
     def _report(self, trainer: L.Trainer, pl_module: L.LightningModule, per_step: float, timed: int) -> None:

@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 from types import SimpleNamespace
 
+import pytest
 import torch
 
 from callbacks.eta import FitETA
@@ -62,6 +63,29 @@ def test_the_pace_line_counts_to_max_steps_when_that_ends_the_fit_first(capsys):
     trainer.max_steps = -1  # the epochs end it: 300 epochs of 6 steps
     eta._report(trainer, SimpleNamespace(device=torch.device("cpu")), 389.0, 1)
     assert capsys.readouterr().out.splitlines()[0].endswith(", 300 epochs ~ 8.1 days")
+
+
+def test_the_pace_leaves_out_validation_and_rollouts_between_steps(monkeypatch, capsys):
+    """Epochs of 3 steps of 10 s with 100 s of validation and rollouts after each: the pace over 5 steps is
+    10 s/step (the line once counted the pause: 43 s/step over 3 steps)."""
+    clock = [0.0]
+    monkeypatch.setattr("callbacks.eta.time.monotonic", lambda: clock[0])
+    trainer = SimpleNamespace(num_training_batches=3, max_epochs=4, current_epoch=0, max_steps=-1, global_step=0,
+                              loggers=[])
+    module, eta = SimpleNamespace(device=torch.device("cpu")), FitETA()
+    eta.on_validation_end(trainer, module)  # the sanity check before the first step
+    for epoch in range(3):
+        trainer.current_epoch = epoch
+        eta.on_train_epoch_start(trainer, module)
+        for i in range(3):
+            clock[0] += 10.0
+            eta.on_train_batch_end(trainer, module, None, None, i)
+        clock[0] += 100.0  # validation, rollouts, a checkpoint
+        eta.on_validation_end(trainer, module)
+    assert eta.estimate is not None and eta.estimate["seconds_per_step"] == pytest.approx(10.0)
+    assert "pace       10 s/step on cpu" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="skip=0"):
+        FitETA(skip=0)
 
 
 def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):

@@ -115,7 +115,7 @@ def test_a_cpu_fit_with_cameras_says_what_the_encoders_cost_before_the_first_ste
 
         @contextlib.contextmanager
         def forward_context(self):
-            hooks = [enc.register_forward_hook(lambda *_: time.sleep(0.05)) for enc in module.policy.encoder.images.values()]
+            hooks = [enc.register_forward_hook(lambda *_: time.sleep(0.2)) for enc in module.policy.encoder.images.values()]
             try:
                 yield
             finally:
