@@ -138,8 +138,17 @@ class FitETA(Callback):
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._resume_timing()
 
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """A fit that ended before the estimate was due (a few steps, as in ``--trainer.max_steps 3``, which is
+        how one measures a config's cost) still says its pace, over the steps it timed."""
+        timed = self._seen - self.skip
+        if self.estimate is None and timed > 0:
+            self._report(trainer, pl_module, self._spent / timed, timed, ended=True)
+
     @rank_zero_only
-    def _report(self, trainer: L.Trainer, pl_module: L.LightningModule, per_step: float, timed: int) -> None:
+    def _report(self, trainer: L.Trainer, pl_module: L.LightningModule, per_step: float, timed: int,
+                ended: bool = False) -> None:
+        """``ended``: the fit is over (cut short by ``trainer.max_steps``): say what all of ``max_epochs`` costs."""
         per_epoch_steps = trainer.num_training_batches if isinstance(trainer.num_training_batches, int) else None
         device = pl_module.device.type
         threads = torch.get_num_threads()
@@ -150,7 +159,9 @@ class FitETA(Callback):
             epoch_s = per_step * per_epoch_steps
             text += f": an epoch ({per_epoch_steps} steps) ~ {duration(epoch_s)}"
             epochs = trainer.max_epochs if trainer.max_epochs and trainer.max_epochs > 0 else None
-            if epochs:
+            if epochs and ended:
+                text += f"; {epochs} epoch{'s' if epochs != 1 else ''} ~ {duration(epoch_s * epochs)}"
+            elif epochs:
                 left = epochs - trainer.current_epoch
                 total, what = epoch_s * left, f"{left} epoch{'s' if left != 1 else ''}"
                 steps_left = max(trainer.max_steps - trainer.global_step, 0)

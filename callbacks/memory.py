@@ -126,6 +126,7 @@ class PeakMemory(Callback):
     def __init__(self, interval_s: float = 0.5) -> None:
         self.interval_s = interval_s
         self.peak_bytes, self.peak_processes = 0, 0
+        self.peak_rss_main: int | None = None  # ru_maxrss at fit end: the tag and the summary line give this one
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -171,16 +172,18 @@ class PeakMemory(Callback):
         if self._thread is None:
             return
         self.stop()
+        self.peak_rss_main = main_peak_rss()
         logger = mlflow_logger(trainer)
         if logger is not None:
             logger.experiment.set_tag(logger.run_id, "peak_memory_gb", f"{self.peak_bytes / GB:.2f}")
-            logger.experiment.set_tag(logger.run_id, "peak_rss_main_gb", f"{main_peak_rss() / GB:.2f}")
+            logger.experiment.set_tag(logger.run_id, "peak_rss_main_gb", f"{self.peak_rss_main / GB:.2f}")
 
     def summary(self) -> str | None:
         """The fit-end line (None when nothing was sampled)."""
         if not self.peak_bytes:
             return None
         children = self.peak_processes - 1
+        rss = self.peak_rss_main if self.peak_rss_main is not None else main_peak_rss()  # the fit's, as its tag
         who = f"this process and {children} child process{'es' if children != 1 else ''}" if children else "this process"
         return (f"memory     peak {self.peak_bytes / GB:.2f} GB ({who}, anonymous + shared memory; sampled every "
-                f"{self.interval_s:g} s); this process alone: {main_peak_rss() / GB:.2f} GB resident at most")
+                f"{self.interval_s:g} s); this process alone: {rss / GB:.2f} GB resident at most")

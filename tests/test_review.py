@@ -86,6 +86,16 @@ def test_the_pace_leaves_out_validation_and_rollouts_between_steps(monkeypatch, 
     assert "pace       10 s/step on cpu" in capsys.readouterr().out
     with pytest.raises(ValueError, match="skip=0"):
         FitETA(skip=0)
+    # a fit of three steps (max_steps 3, the way a config's cost is measured) says its pace when it ends
+    short = FitETA()
+    for i in range(3):
+        clock[0] += 20.0
+        short.on_train_batch_end(trainer, module, None, None, i)
+    assert short.estimate is None
+    short.on_train_end(trainer, module)
+    line = capsys.readouterr().out.splitlines()[0]
+    assert short.estimate == {"seconds_per_step": pytest.approx(20.0)}
+    assert line.endswith("over 2 steps: an epoch (3 steps) ~ 60 s; 4 epochs ~ 4 min"), line
 
 
 def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):
