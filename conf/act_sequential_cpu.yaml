@@ -5,7 +5,8 @@
 # (conf/act_sequential_lowdim.yaml) needs. What it costs (benchmarks/RESULTS.md section 10): at act_cpu.yaml's cost
 # per frame on a CPU with AMX, ~6.4 h at two threads; on a 2-core AMD EPYC without AVX-512 (one thread, beside two
 # other fits) bf16 autocast took 389 s per step and fp32 (--trainer.precision 32-true, which a fit's first lines
-# suggest there) 74 s: 6 steps an epoch, ~37 h for 300. GPU work in practice; resume with --ckpt_path last.
+# suggest there) 74 s: 6 steps an epoch, ~37 h for 300; on a 2-core AMD EPYC with AVX-512 bf16 instructions (two
+# threads) bf16 is 2.6x faster than fp32, ~7.5 h for 300. GPU work in practice; resume with --ckpt_path last.
 # python -m mtil fit --config conf/act_sequential_cpu.yaml
 base: act_cpu.yaml
 trainer:
