@@ -43,10 +43,11 @@ def duration(seconds: float) -> str:
 def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Precision | None = None) -> str | None:
     """On a CPU, before the first step: what the image encoders will cost per epoch, from the fastest of three timed
     forward passes of ``FRAMES`` blank frames per camera (eval mode, no gradient, no random numbers drawn: the
-    model and the training stream stay as they are; forward + backward is taken as 3x the forward). Two frames
-    were too few: per-call overhead hid that bf16 autocast halves the encoder's time on a CPU with bf16 instructions. Timed under the trainer's
-    ``precision`` (its autocast); under a mixed precision also without the autocast, with a hint when the
-    autocast is the slower (bf16 on a CPU without bf16 instructions). None without cameras."""
+    model and the training stream stay as they are; forward + backward is taken as 3x the forward; two frames
+    were too few: per-call overhead hid that bf16 autocast halves the encoders' time on a CPU with bf16
+    instructions). Timed under the trainer's ``precision`` (its autocast); under a mixed precision also without
+    the autocast, with a hint when the autocast is the slower (bf16 on a CPU without bf16 instructions). None
+    without cameras."""
     policy = getattr(pl_module, "policy", None)
     images = getattr(getattr(policy, "encoder", None), "images", None)
     if not images:
