@@ -62,11 +62,14 @@ def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Pr
             frames = torch.zeros(FRAMES, *spec[key], dtype=torch.uint8, device=pl_module.device)
             with torch.no_grad(), context():
                 enc(frames)  # warm-up
-                best = math.inf
-                for _ in range(3):  # the fastest of three: a shared CPU makes single passes noisy
+                best, spent = math.inf, 0.0
+                for _ in range(3):  # the fastest of three: a shared CPU makes single fast passes noisy
                     t0 = time.monotonic()
                     enc(frames)
-                    best = min(best, time.monotonic() - t0)
+                    took = time.monotonic() - t0
+                    best, spent = min(best, took), spent + took
+                    if spent > 1.0:  # slow passes (large frames, emulated bf16) are steady: start-up stays short
+                        break
             seconds += 3 * best / FRAMES  # per step's frame of this camera, forward + backward
             enc.train(was)
         return seconds
@@ -124,9 +127,14 @@ class FitETA(Callback):
             self._spent += now - self._last
         if self._seen >= self.skip:
             self._last = now
-        timed = self._seen - self.skip
+        timed = self._timed
         if timed > 0 and (timed >= self.steps or self._spent >= self.max_wait_s):  # slow steps: say it after a minute
             self._report(trainer, pl_module, self._spent / timed, timed)
+
+    @property
+    def _timed(self) -> int:
+        """Steps timed so far (those after the ``skip`` warm-up steps)."""
+        return self._seen - self.skip
 
     def _resume_timing(self) -> None:
         """What ran since the last step (validation, rollouts, checkpoints) is not a training step's time."""
@@ -142,9 +150,8 @@ class FitETA(Callback):
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """A fit that ended before the estimate was due (a few steps, as in ``--trainer.max_steps 3``, which is
         how one measures a config's cost) still says its pace, over the steps it timed."""
-        timed = self._seen - self.skip
-        if self.estimate is None and timed > 0:
-            self._report(trainer, pl_module, self._spent / timed, timed, ended=True)
+        if self.estimate is None and self._timed > 0:
+            self._report(trainer, pl_module, self._spent / self._timed, self._timed, ended=True)
 
     @rank_zero_only
     def _report(self, trainer: L.Trainer, pl_module: L.LightningModule, per_step: float, timed: int,
