@@ -41,7 +41,7 @@ MTIL_FULL = {"memory_cue": ["memory.yaml"], "memory_sequence": ["memory_sequence
              "act_cube_lowdim": ["act_lowdim.yaml"], "act_insertion_lowdim": ["act_insertion_lowdim.yaml"],
              "robomimic_lift": ["robomimic_lift.yaml"], "robomimic_can": ["robomimic_can.yaml"],
              "robomimic_square": ["robomimic_square.yaml"], "act_sequential_lowdim": ["act_sequential_lowdim.yaml"],
-             "robomimic_lift_image": ["robomimic_lift_image.yaml"], "robomimic_can_image": ["robomimic_can_image.yaml"],
+             **{f"robomimic_{t}_image": [f"robomimic_{t}_image.yaml"] for t in ("lift", "can", "square")},
              "act_cube_image": ["act_cpu.yaml"], "act_insertion_image": ["act_insertion_cpu.yaml"],
              "act_sequential_image": ["act_sequential_cpu.yaml"]}
 
@@ -70,7 +70,7 @@ def baseline(prefix: str, cpu: bool = True) -> dict[str, list[str]]:
             "act_cube_image": [f"baselines/act_{prefix}{size}.yaml"],
             "act_insertion_image": [f"baselines/act_insertion_{prefix}{size}.yaml"],
             "act_sequential_image": [f"baselines/act_sequential_{prefix}{size}.yaml"],
-            **{f"robomimic_{t}_image": [f"baselines/robomimic_{t}_image_{prefix}.yaml"] for t in ("lift", "can")}}
+            **{f"robomimic_{t}_image": [f"baselines/robomimic_{t}_image_{prefix}.yaml"] for t in ("lift", "can", "square")}}
 
 
 METHODS: dict[str, tuple[str, dict[str, list[str]]]] = {
