@@ -4,7 +4,13 @@
                (training steps only; validation and rollouts come on top)
 
 Lightning's progress bar shows the rate and the time left in the current epoch; this says what the whole run
-costs before one waits for it, which on a CPU can be weeks. On a CPU a fit with cameras also starts with a line
+costs before one waits for it, which on a CPU can be weeks. Where the progress bar is off (a fit logged to a file,
+as ``benchmarks/compare.py`` runs them), it also prints, at the end of an epoch at most every ``every_s``:
+
+    progress   27 of 100 epochs (step 324/1200), val/loss 0.1135 at epoch 19, 14 min so far, ~38 min left
+
+the time left measured on this fit's own steps since it started (or resumed), validation included; epochs are
+counted as the closing lines count them (``finished after 27 epochs``, ``at epoch 19`` naming ``epoch019``). On a CPU a fit with cameras also starts with a line
 estimating the image encoders' share (``image_cost_note``), before a first step that may itself take minutes. ``python -m mtil fit`` adds it to every fit; the
 estimate is also the run's tag ``eta_at_start``.
 """
@@ -96,12 +102,17 @@ def image_cost_note(pl_module: L.LightningModule, datamodule: Any, precision: Pr
 class FitETA(Callback):
     """Times training steps after the first ``skip`` (which pay for warm-up): ``steps`` of them, or as many as
     ``max_wait_s`` allows (at least one), then prints the estimate. Validation, rollouts and checkpoints between
-    two steps are left out of the timing (an epoch shorter than the timed steps would otherwise count them)."""
+    two steps are left out of the timing (an epoch shorter than the timed steps would otherwise count them).
+    ``every_s``: without a progress bar, a progress line after an epoch when this long has passed since the last
+    (None: never); not after the last epoch, which the fit's closing lines report."""
 
-    def __init__(self, steps: int = 5, skip: int = 1, max_wait_s: float = 60.0) -> None:
+    def __init__(self, steps: int = 5, skip: int = 1, max_wait_s: float = 60.0, every_s: float | None = 60.0) -> None:
         if skip < 1:
             raise ValueError(f"FitETA: skip={skip} must be >= 1 (a step is timed from the end of the one before)")
-        self.steps, self.skip, self.max_wait_s = steps, skip, max_wait_s
+        self.steps, self.skip, self.max_wait_s, self.every_s = steps, skip, max_wait_s, every_s
+        self._start: tuple[float, int] | None = None  # (time, global step) when this fit's training started
+        self._said = 0.0  # when the last progress line was printed
+        self._val: tuple[int, float] | None = None  # (epoch, val/loss) of the last validation
         self._seen = 0
         self._last: float | None = None  # the end of the last timed interval: a step, or a pause between steps
         self._spent = 0.0
@@ -143,6 +154,37 @@ class FitETA(Callback):
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._resume_timing()
+        val = trainer.callback_metrics.get("val/loss")
+        if val is not None and not trainer.sanity_checking:
+            self._val = (trainer.current_epoch, float(val))
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._start = (time.monotonic(), trainer.global_step)  # a resumed fit counts from where it resumed
+        self._said = self._start[0]
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self.every_s is None or trainer.progress_bar_callback is not None or self._start is None:
+            return
+        now, done = time.monotonic(), trainer.global_step
+        total = trainer.estimated_stepping_batches
+        last_epoch = trainer.max_epochs is not None and 0 < trainer.max_epochs <= trainer.current_epoch + 1
+        if now - self._said < self.every_s or done >= total or last_epoch:
+            return
+        self._said = now
+        self._progress(trainer, now, done, total)
+
+    @rank_zero_only
+    def _progress(self, trainer: L.Trainer, now: float, done: int, total: float) -> None:
+        epochs = f" of {trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""
+        steps = f"/{total:.0f}" if math.isfinite(total) else ""
+        text = f"progress   {trainer.current_epoch + 1}{epochs} epochs (step {done}{steps})"
+        if self._val is not None:
+            text += f", val/loss {self._val[1]:.4g} at epoch {self._val[0]}"
+        t0, step0 = self._start
+        text += f", {duration(now - t0)} so far"
+        if math.isfinite(total) and done > step0:
+            text += f", ~{duration((now - t0) * (total - done) / (done - step0))} left"
+        print(text, flush=True)
 
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._resume_timing()

@@ -71,7 +71,7 @@ def test_the_pace_leaves_out_validation_and_rollouts_between_steps(monkeypatch, 
     clock = [0.0]
     monkeypatch.setattr("callbacks.eta.time.monotonic", lambda: clock[0])
     trainer = SimpleNamespace(num_training_batches=3, max_epochs=4, current_epoch=0, max_steps=-1, global_step=0,
-                              loggers=[])
+                              loggers=[], callback_metrics={}, sanity_checking=False)
     module, eta = SimpleNamespace(device=torch.device("cpu")), FitETA()
     eta.on_validation_end(trainer, module)  # the sanity check before the first step
     for epoch in range(3):
@@ -96,6 +96,55 @@ def test_the_pace_leaves_out_validation_and_rollouts_between_steps(monkeypatch, 
     line = capsys.readouterr().out.splitlines()[0]
     assert short.estimate == {"seconds_per_step": pytest.approx(20.0)}
     assert line.endswith("over 2 steps: an epoch (3 steps) ~ 60 s; 4 epochs ~ 4 min"), line
+
+
+def test_without_a_progress_bar_a_fit_says_how_far_it_is_and_what_is_left(monkeypatch, capsys):
+    """A fit resumed at step 6 of 30 (3 steps an epoch, 10 epochs): epochs of 30 s, 40 s of validation after every
+    second; with ``every_s=50`` a line after epoch index 3 and 5, the time left from this fit's own pace,
+    validation included; none after the last epoch, none with a progress bar, none for the sanity check."""
+    clock = [0.0]
+    monkeypatch.setattr("callbacks.eta.time.monotonic", lambda: clock[0])
+    trainer = SimpleNamespace(num_training_batches=3, max_epochs=10, current_epoch=2, max_steps=-1, global_step=6,
+                              estimated_stepping_batches=30, progress_bar_callback=None, sanity_checking=True,
+                              callback_metrics={"val/loss": torch.tensor(9.0)}, loggers=[])
+    module, eta = SimpleNamespace(device=torch.device("cpu")), FitETA(every_s=50)
+    eta.on_validation_end(trainer, module)  # the sanity check: not a validation of this fit's weights
+    trainer.sanity_checking = False
+    eta.on_train_start(trainer, module)
+    for epoch in range(2, 10):
+        trainer.current_epoch = epoch
+        eta.on_train_epoch_start(trainer, module)
+        for i in range(3):
+            clock[0] += 10.0
+            trainer.global_step += 1
+            eta.on_train_batch_end(trainer, module, None, None, i)
+        if epoch % 2:
+            clock[0] += 40.0
+            trainer.callback_metrics = {"val/loss": torch.tensor(0.5 / epoch)}
+            eta.on_validation_end(trainer, module)
+        eta.on_train_epoch_end(trainer, module)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("progress")]
+    assert lines[:2] == ["progress   4 of 10 epochs (step 12/30), val/loss 0.1667 at epoch 3, 2 min so far, ~5 min left",
+                         "progress   6 of 10 epochs (step 18/30), val/loss 0.1 at epoch 5, 3 min so far, ~3 min left"]
+    assert len(lines) == 3 and lines[2].startswith("progress   8 of 10 epochs (step 24/30)"), lines  # not after 10
+    trainer.progress_bar_callback, trainer.current_epoch = object(), 5  # the bar says it already
+    clock[0] += 1000.0
+    eta.on_train_epoch_end(trainer, module)
+    assert "progress" not in capsys.readouterr().out
+
+
+def test_a_fit_logged_to_a_file_prints_progress_lines(workdir, monkeypatch, capsys):
+    """Through the CLI, with the progress bar off (as compare.py runs fits): a line after each epoch but the last."""
+    class EveryEpoch(FitETA):
+        def __init__(self) -> None:
+            super().__init__(every_s=0.0)
+
+    monkeypatch.setattr("mtil.verbs.config.FitETA", EveryEpoch)
+    cli_main(tiny_fit_args(epochs=3))
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("progress")]
+    assert [re.sub(r"\(step.*", "", line) for line in lines] == ["progress   1 of 3 epochs ", "progress   2 of 3 epochs "], lines
+    assert re.fullmatch(r"progress   2 of 3 epochs \(step 6/9\), val/loss [\d.e-]+ at epoch 1, \d+ s so far, ~\d+ s left",
+                        lines[1]), lines
 
 
 def test_run_names_say_what_ran_and_differ_with_the_same_seed(workdir):
