@@ -10,9 +10,10 @@ as ``benchmarks/compare.py`` runs them), it also prints, at the end of an epoch 
     progress   27 of 100 epochs (step 324/1200), val/loss 0.1135 at epoch 19, 14 min so far, ~38 min left
 
 the time left measured on this fit's own steps since it started (or resumed), validation included; epochs are
-counted as the closing lines count them (``finished after 27 epochs``, ``at epoch 19`` naming ``epoch019``). On a CPU a fit with cameras also starts with a line
-estimating the image encoders' share (``image_cost_note``), before a first step that may itself take minutes. ``python -m mtil fit`` adds it to every fit; the
-estimate is also the run's tag ``eta_at_start``.
+counted as the closing lines count them (``finished after 27 epochs``, ``at epoch 19`` naming ``epoch019``).
+On a CPU a fit with cameras also starts with a line estimating the image encoders' share (``image_cost_note``),
+before a first step that may itself take minutes. ``python -m mtil fit`` adds it to every fit; the estimate is
+also the run's tag ``eta_at_start``.
 """
 
 from __future__ import annotations
@@ -166,9 +167,11 @@ class FitETA(Callback):
         if self.every_s is None or trainer.progress_bar_callback is not None or self._start is None:
             return
         now, done = time.monotonic(), trainer.global_step
-        total = trainer.estimated_stepping_batches
         last_epoch = trainer.max_epochs is not None and 0 < trainer.max_epochs <= trainer.current_epoch + 1
-        if now - self._said < self.every_s or done >= total or last_epoch:
+        if now - self._said < self.every_s or last_epoch:
+            return
+        total = trainer.estimated_stepping_batches  # only when a line is due: Lightning recomputes it per call
+        if done >= total:
             return
         self._said = now
         self._progress(trainer, now, done, total)
