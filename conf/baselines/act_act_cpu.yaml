@@ -2,11 +2,11 @@
 # region of a 240x320 render, cheap rendering, bf16 autocast) at ACT's CPU size (hidden 128, ff 512, 2 encoder +
 # 1 decoder layers, 2 CVAE layers, batch 64, as act_lowdim_act_cpu.yaml); the small CNN from scratch, its
 # 12x16 feature map as 192 image tokens with 2-D sine positions (ACT's design, ResNet-18's map in the paper).
-# Not an hour's work on a CPU: 6.5 s per step of 64 windows in fp32 (benchmarks/baseline_step_cost.py; one
-# thread of a 2-core AVX-512 Xeon without AMX, another fit beside it), 34 min per epoch of 313 steps, 11 h for 20;
-# dropout's random numbers alone take 27% of a step (CPU RNG, mostly on the attention weights of 193 tokens).
-# act_cpu.yaml's bf16 autocast is kept (the fastest setting on a CPU with AMX, RESULTS §12); without AMX it took
-# 8.7 s per step: there, add `--trainer.precision 32-true`. GPU work in practice.
+# What a step costs (benchmarks/baseline_step_cost.py, 64 windows): 6.5 s fp32 on one thread of a 2-core
+# AVX-512 Xeon without AMX (another fit beside it; 8.7 s with bf16 there: add `--trainer.precision 32-true`),
+# 11 h for 20 epochs of 313 steps; 1.42 s fp32 and 1.07 s with the kept bf16 autocast on two threads of an
+# AVX-512 EPYC with avx512_bf16, ~1.9 h for 20 (RESULTS §9). Dropout's random numbers take 27% of a step
+# (CPU RNG, mostly on the attention weights of 193 tokens).
 # python -m mtil fit --config conf/baselines/act_act_cpu.yaml
 base: ../act_cpu.yaml
 trainer:

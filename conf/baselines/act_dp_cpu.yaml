@@ -2,10 +2,11 @@
 # 96x128 table region of a 240x320 render, cheap rendering, bf16 autocast) at DP's CPU size (down_dims
 # [64, 128, 256], DDIM 10 steps, as act_lowdim_dp_cpu.yaml); the small CNN from scratch through a spatial
 # softmax (32 keypoints -> 64 features; DP's visual core, ResNet-18 in the paper); 64 windows per batch (DP's
-# image batch). Not an hour's work on a CPU: 1.6 s per step of 64 windows in fp32 (benchmarks/baseline_step_cost.py;
-# one thread of a 2-core AVX-512 Xeon without AMX, another fit beside it), 8 min per epoch of 313 steps, 4 h for
-# 30; with act_cpu.yaml's bf16 autocast (kept: the fastest on a CPU with AMX) 3.0 s there: add
-# `--trainer.precision 32-true` on a CPU without AMX.
+# image batch). A step of 64 windows (benchmarks/baseline_step_cost.py): 1.6 s fp32 on one thread of a 2-core
+# AVX-512 Xeon without AMX (another fit beside it; 3.0 s with the kept bf16 autocast there: add
+# `--trainer.precision 32-true`), 4 h for 30 epochs of 313 steps; 0.31 s fp32, 0.24 s bf16 on two threads of an
+# AVX-512 EPYC with avx512_bf16, ~40 min of steps for 30 epochs (seed 100 fitted in 91 min with validation,
+# partly beside the test suite; RESULTS §9).
 # python -m mtil fit --config conf/baselines/act_dp_cpu.yaml
 base: ../act_cpu.yaml
 trainer:
