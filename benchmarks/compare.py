@@ -5,7 +5,9 @@ checkpoint with the minimum ``val/loss`` (Robomimic: the final one, as the paper
 evaluated with ``python -m mtil evaluate`` over 50 seeded rollouts (the same episode seeds for every method), and
 the table has the paper's shape: method | history | success per task (mean ± std over seeds, and the 95% Wilson
 interval of all rollouts pooled), with the training time per run.
-Every fit is an MLflow run nested under one parent run of the comparison (experiment ``compare``).
+Every fit is an MLflow run nested under one parent run of the comparison (experiment ``compare``); at the end the
+table (``comparison.md``) and a figure of it (``comparison.png``: bars, intervals and each seed; also in the work
+directory) are logged to the parent run.
 
 Resumable: finished runs are read back from ``<workdir>/runs.jsonl`` and skipped; a fit that was cut continues
 from its ``last.ckpt`` (``--ckpt_path last``). The command of every run is printed before it starts. The fits
@@ -17,7 +19,7 @@ settings changed (``evaluate --policy_set``; e.g. Diffusion Policy's ``scheduler
 a run trained before is evaluated, not trained again, and its row is a method of its own in the table.
 
     python benchmarks/compare.py --tasks memory_cue memory_sequence [--methods ...] [--seeds 100 200 300]
-    python benchmarks/compare.py --table_from bench_compare/runs.jsonl [more/runs.jsonl ...]
+    python benchmarks/compare.py --table_from bench_compare/runs.jsonl [more/runs.jsonl ...] [--plot table.png]
 """
 
 from __future__ import annotations
@@ -145,6 +147,16 @@ def labels(rows: list[dict]) -> list[tuple[str, str]]:
     return sorted({(label(r), r["method"]) for r in rows}, key=lambda lm: (list(METHODS).index(lm[1]), lm[0]))
 
 
+def cell(got: list[dict]) -> dict[str, Any]:
+    """One method on one task over its seeds: each seed's success rate, their mean and spread, and the 95% Wilson
+    interval of all rollouts pooled (``k`` successes of ``n``)."""
+    rates = [r["success"] for r in got]
+    k, n = sum(r["successes"] for r in got), sum(r["completed"] for r in got)
+    lo, hi = wilson(k, n)
+    return {"rates": rates, "seeds": [r["seed"] for r in got], "mean": statistics.mean(rates),
+            "std": statistics.stdev(rates) if len(rates) > 1 else None, "k": k, "n": n, "lo": lo, "hi": hi}
+
+
 def table(rows: list[dict]) -> str:
     tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
     out = ["| method | history | " + " | ".join(tasks) + " | train time / run |",
@@ -156,13 +168,10 @@ def table(rows: list[dict]) -> str:
             if not got:
                 cells.append("—")
                 continue
-            rates = [r["success"] for r in got]
-            k, n = sum(r["successes"] for r in got), sum(r["completed"] for r in got)
-            lo, hi = wilson(k, n)
-            several = len(rates) > 1  # one seed has no spread to report: say which seed it is instead
-            spread = f" ± {100 * statistics.stdev(rates):.1f}" if several else ""
-            count = f"n={len(rates)}" if several else f"n=1: seed {got[0]['seed']}"
-            cells.append(f"{100 * statistics.mean(rates):.1f}%{spread} ({count}; CI {100 * lo:.0f}–{100 * hi:.0f}%)")
+            c = cell(got)
+            # one seed has no spread to report: say which seed it is instead
+            spread, count = (f" ± {100 * c['std']:.1f}", f"n={len(got)}") if c["std"] is not None else ("", f"n=1: seed {c['seeds'][0]}")
+            cells.append(f"{100 * c['mean']:.1f}%{spread} ({count}; CI {100 * c['lo']:.0f}–{100 * c['hi']:.0f}%)")
             whole = [r["train_s"] for r in got if not r.get("resumed", "--ckpt_path" in r.get("fit", []))]  # a resumed fit's time is only its last part
             peaks = [r["peak_memory_gb"] for r in got if r.get("peak_memory_gb")]
             memory = f", peak {max(peaks):.1f} GB" if peaks else ""
@@ -170,6 +179,52 @@ def table(rows: list[dict]) -> str:
             times.append(named + (f"{statistics.mean(whole):.0f} s" if whole else "—") + memory)
         out.append(f"| {name} | {METHODS[m][0]} | " + " | ".join(cells) + f" | {'; '.join(times)} |")
     return "\n".join(out)
+
+
+def plot(rows: list[dict], path: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    """The table as a figure, written to ``path`` (PNG, atomically): per task a group of bars, one per method, the
+    mean success over seeds, with the pooled 95% interval as a line and each seed's rate as a dot; a method not
+    run on a task has no bar there. Returns what was drawn: {(method label, task): ``cell``}."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mtil.files import atomic_write_bytes
+
+    tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
+    names = [name for name, _ in labels(rows)]
+    drawn = {(name, t): cell(got) for name in names for t in tasks
+             if (got := [r for r in rows if label(r) == name and r["task"] == t])}
+    width = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(2.0 + 1.3 * len(tasks) * max(1.0, len(names) / 5), 4.2))
+    for j, name in enumerate(names):
+        xs = [i - 0.4 + width * (j + 0.5) for i, t in enumerate(tasks) if (name, t) in drawn]
+        cells = [drawn[name, t] for t in tasks if (name, t) in drawn]
+        bars = ax.bar(xs, [100 * c["mean"] for c in cells], width * 0.9, label=name)
+        ax.vlines(xs, [100 * c["lo"] for c in cells], [100 * c["hi"] for c in cells], color="k", lw=1)
+        for x, c in zip(xs, cells):
+            ax.plot([x] * len(c["rates"]), [100 * v for v in c["rates"]], "o", ms=2.5, color="k",
+                    markerfacecolor=bars.patches[0].get_facecolor())
+            if c["mean"] < 0.05:  # a bar too short to see: its value above the interval
+                ax.text(x, 100 * c["hi"] + 1, f"{100 * c['mean']:.0f}%", ha="center", va="bottom", fontsize=6)
+        for i, t in enumerate(tasks):
+            if (name, t) not in drawn:  # no run: say so, not an empty place that reads as 0%
+                ax.text(i - 0.4 + width * (j + 0.5), 1, "not run", rotation=90, ha="center", va="bottom",
+                        fontsize=6, color="grey")
+    ax.set_xticks(range(len(tasks)), tasks, rotation=20, ha="right")
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title("mean over seeds (bars), pooled 95% interval (lines), each seed (dots)", fontsize=9)
+    ax.legend(fontsize=7, ncol=min(3, len(names)), loc="lower left", bbox_to_anchor=(0, 1.08), frameon=False)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return drawn
 
 
 def stage_table(rows: list[dict], task: str) -> str:
@@ -255,17 +310,22 @@ def main() -> None:
                         "scheduler=ddpm; runs trained before are evaluated, not trained again")
     p.add_argument("--table_from", nargs="+", metavar="RUNS_JSONL",
                    help="print the table of one or more runs.jsonl files (rows pooled) and exit")
+    p.add_argument("--plot", metavar="PNG", help="with --table_from: also draw the table as a figure (bars with "
+                   "intervals and seeds) to this file; a comparison run always draws <workdir>/comparison.png")
     args = p.parse_args()
+    sys.path.insert(0, str(REPO))
+    if args.plot and not args.table_from:
+        p.error("--plot goes with --table_from (a comparison run draws <workdir>/comparison.png and logs it)")
     if args.table_from:
         rows = read_runs(args.table_from)
-        print(table(rows))
-        for task in sorted({r["task"] for r in rows if len(r.get("stage_success") or []) > 1}):
-            print("\n" + stage_table(rows, task))
+        print(report(rows))
+        if args.plot and rows:
+            plot(rows, Path(args.plot))
+            print(f"\nplot: {args.plot}")
         return
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     os.chdir(work)
-    sys.path.insert(0, str(REPO))
     from callbacks.memory import PeakMemory
     from mtil.checkpoints import newest_run
     from mtil.verbs.config import cli_main
@@ -318,9 +378,30 @@ def main() -> None:
             done.append(row)
             print(f"  success {row['success']:.1%}", flush=True)
     ran = [r for r in done if key(r) in wanted and r.get("policy_overrides", {}) in ({}, settings)]
-    print("\n" + table(ran))
-    for task in [t for t in args.tasks if any(len(r.get("stage_success") or []) > 1 for r in ran if r["task"] == t)]:
-        print("\n" + stage_table(ran, task))
+    text = report(ran)
+    print("\n" + text)
+    if ran:
+        plot(ran, work / "comparison.png")
+        log_report(parent, text, work / "comparison.png")
+
+
+def report(rows: list[dict]) -> str:
+    """The table, and the stage table of every task with stages."""
+    staged = [t for t in TASKS if any(len(r.get("stage_success") or []) > 1 for r in rows if r["task"] == t)]
+    return "\n\n".join([table(rows), *(stage_table(rows, t) for t in staged)])
+
+
+def log_report(parent: str, text: str, figure: Path) -> None:
+    """The table (``comparison.md``) and its figure as artifacts of the comparison's MLflow parent run."""
+    import mlflow
+
+    from mtil.tracking import resolve_tracking_uri
+
+    uri = resolve_tracking_uri()
+    client = mlflow.MlflowClient(uri)
+    client.log_text(parent, text + "\n", "comparison.md")
+    client.log_artifact(parent, str(figure))
+    print(f"\nplot: {figure}; table and plot logged to MLflow run {parent} ({uri})", flush=True)
 
 
 if __name__ == "__main__":

@@ -304,6 +304,15 @@ def test_compare_runs_resumes_and_prints_the_paper_table(workdir):
     assert again["evaluate"][-2:] == ["--policy_set", "inference_steps=3"]
     assert first.stdout.count("\n  python -m mtil fit ") == 1 and "python -m mtil evaluate --ckpt_path" in first.stdout
     assert "| Diffusion Policy | 2 |" in first.stdout and "| Diffusion Policy (inference_steps=3) | 2 |" in first.stdout
+    # the table and its figure are artifacts of the comparison's parent run, the figure also in the work directory
+    import mlflow
+
+    parent = (workdir / "cmp" / "parent_run.txt").read_text().strip()
+    client = mlflow.MlflowClient(f"sqlite:///{workdir / 'cmp' / 'mlflow.db'}")
+    assert {a.path for a in client.list_artifacts(parent)} == {"comparison.md", "comparison.png"}
+    table = Path(client.download_artifacts(parent, "comparison.md", str(workdir))).read_text()
+    assert "| Diffusion Policy (inference_steps=3) | 2 |" in table
+    assert (workdir / "cmp" / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "(1 already done)" in second.stdout
     assert "[1/" not in second.stdout and "evaluated again" not in second.stdout
@@ -345,6 +354,37 @@ def test_compare_table_pools_several_files_and_refuses_a_run_held_twice(tmp_path
         compare.read_runs([str(a)])
     with pytest.raises(SystemExit, match="nowhere.jsonl: no such file"):
         compare.read_runs([str(tmp_path / "nowhere.jsonl")])
+
+
+def test_compare_draws_its_table_with_intervals_and_seeds(tmp_path):
+    """``--table_from ... --plot F`` draws what the table says: per (method, task) the mean of the seeds' rates and
+    the pooled Wilson interval, a PNG written whole (no temporary file left beside it); ``--plot`` alone is refused."""
+    import json
+    import subprocess
+    import sys
+
+    compare = compare_script()
+    run = {"method": "ACT", "task": "memory_cue", "seed": 100, "success": 0.5, "successes": 1, "completed": 2,
+           "train_s": 10.0, "policy_overrides": {}}
+    rows = [run, {**run, "seed": 200, "success": 1.0, "successes": 2},
+            {**run, "method": "Diffusion Policy", "task": "memory_sequence", "success": 0.0, "successes": 0}]
+    drawn = compare.plot(rows, tmp_path / "a.png")
+    assert set(drawn) == {("ACT", "memory_cue"), ("Diffusion Policy", "memory_sequence")}
+    act = drawn["ACT", "memory_cue"]
+    assert act["rates"] == [0.5, 1.0] and act["mean"] == 0.75 and (act["k"], act["n"]) == (3, 4)
+    assert (act["lo"], act["hi"]) == compare.wilson(3, 4) and 0.30 < act["lo"] < 0.31 and 0.95 < act["hi"] < 0.96
+    assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    runs = tmp_path / "runs.jsonl"
+    runs.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    script = [sys.executable, str(REPO / "benchmarks" / "compare.py")]
+    out = subprocess.run([*script, "--table_from", str(runs), "--plot", str(tmp_path / "b.png")], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "| ACT | 1 | 75.0% ± 35.4 (n=2; CI 30–95%) | — |" in out.stdout and f"plot: {tmp_path / 'b.png'}" in out.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png", "runs.jsonl"]
+    refused = subprocess.run([*script, "--plot", str(tmp_path / "c.png")], capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "--plot goes with --table_from" in refused.stderr
+    assert not (tmp_path / "c.png").exists()
 
 
 def test_every_compare_run_names_configs_that_exist():
