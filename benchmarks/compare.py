@@ -183,8 +183,8 @@ def table(rows: list[dict]) -> str:
 
 def plot(rows: list[dict], path: Path) -> dict[tuple[str, str], dict[str, Any]]:
     """The table as a figure, written to ``path`` (PNG, atomically): per task a group of bars, one per method, the
-    mean success over seeds, with the pooled 95% interval as a line and each seed's rate as a dot; a method not
-    run on a task has no bar there. Returns what was drawn: {(method label, task): ``cell``}."""
+    mean success over seeds, with the pooled 95% interval as a line and each seed's rate as a dot; where a method
+    has no run on a task, "not run" instead of a bar. Returns what was drawn: {(method label, task): ``cell``}."""
     import io
 
     import matplotlib
@@ -296,6 +296,27 @@ def read_runs(files: list[str]) -> list[dict]:
     return rows
 
 
+def report(rows: list[dict]) -> str:
+    """The table, and the stage table of every task with stages."""
+    staged = [t for t in TASKS if any(len(r.get("stage_success") or []) > 1 for r in rows if r["task"] == t)]
+    return "\n\n".join([table(rows), *(stage_table(rows, t) for t in staged)])
+
+
+def log_report(parent: str, text: str, figure: Path) -> None:
+    """The table (``comparison.md``) and its figure as artifacts of the comparison's MLflow parent run, which is
+    then marked finished."""
+    import mlflow
+
+    from mtil.tracking import resolve_tracking_uri
+
+    uri = resolve_tracking_uri()
+    client = mlflow.MlflowClient(uri)
+    client.log_text(parent, text + "\n", "comparison.md")
+    client.log_artifact(parent, str(figure))
+    client.set_terminated(parent)  # FINISHED in the UI; a later call on the same work directory logs to it again
+    print(f"\nplot: {figure}; table and plot logged to MLflow run {parent} ({uri})", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["memory_cue", "memory_sequence"], choices=TASKS)
@@ -383,25 +404,6 @@ def main() -> None:
     if ran:
         plot(ran, work / "comparison.png")
         log_report(parent, text, work / "comparison.png")
-
-
-def report(rows: list[dict]) -> str:
-    """The table, and the stage table of every task with stages."""
-    staged = [t for t in TASKS if any(len(r.get("stage_success") or []) > 1 for r in rows if r["task"] == t)]
-    return "\n\n".join([table(rows), *(stage_table(rows, t) for t in staged)])
-
-
-def log_report(parent: str, text: str, figure: Path) -> None:
-    """The table (``comparison.md``) and its figure as artifacts of the comparison's MLflow parent run."""
-    import mlflow
-
-    from mtil.tracking import resolve_tracking_uri
-
-    uri = resolve_tracking_uri()
-    client = mlflow.MlflowClient(uri)
-    client.log_text(parent, text + "\n", "comparison.md")
-    client.log_artifact(parent, str(figure))
-    print(f"\nplot: {figure}; table and plot logged to MLflow run {parent} ({uri})", flush=True)
 
 
 if __name__ == "__main__":

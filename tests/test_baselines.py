@@ -310,6 +310,7 @@ def test_compare_runs_resumes_and_prints_the_paper_table(workdir):
     parent = (workdir / "cmp" / "parent_run.txt").read_text().strip()
     client = mlflow.MlflowClient(f"sqlite:///{workdir / 'cmp' / 'mlflow.db'}")
     assert {a.path for a in client.list_artifacts(parent)} == {"comparison.md", "comparison.png"}
+    assert client.get_run(parent).info.status == "FINISHED"
     table = Path(client.download_artifacts(parent, "comparison.md", str(workdir))).read_text()
     assert "| Diffusion Policy (inference_steps=3) | 2 |" in table
     assert (workdir / "cmp" / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
