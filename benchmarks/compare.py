@@ -157,14 +157,22 @@ def cell(got: list[dict]) -> dict[str, Any]:
             "std": statistics.stdev(rates) if len(rates) > 1 else None, "k": k, "n": n, "lo": lo, "hi": hi}
 
 
+def by_cell(rows: list[dict]) -> tuple[list[str], dict[tuple[str, str], list[dict]]]:
+    """The tasks run, in the order of ``TASKS``, and the rows of each (method label, task) that has any."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((label(r), r["task"]), []).append(r)
+    return [t for t in TASKS if any(task == t for _, task in groups)], groups
+
+
 def table(rows: list[dict]) -> str:
-    tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
+    tasks, groups = by_cell(rows)
     out = ["| method | history | " + " | ".join(tasks) + " | train time / run |",
            "|---|---|" + "---:|" * (len(tasks) + 1)]
     for name, m in labels(rows):
         cells, times = [], []
         for t in tasks:
-            got = [r for r in rows if label(r) == name and r["task"] == t]
+            got = groups.get((name, t))
             if not got:
                 cells.append("—")
                 continue
@@ -191,34 +199,34 @@ def plot(rows: list[dict], path: Path) -> dict[tuple[str, str], dict[str, Any]]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     from mtil.files import atomic_write_bytes
 
-    tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
+    tasks, groups = by_cell(rows)
     names = [name for name, _ in labels(rows)]
-    drawn = {(name, t): cell(got) for name in names for t in tasks
-             if (got := [r for r in rows if label(r) == name and r["task"] == t])}
+    drawn = {key: cell(got) for key, got in groups.items()}
     width = 0.8 / len(names)
     fig, ax = plt.subplots(figsize=(2.0 + 1.3 * len(tasks) * max(1.0, len(names) / 5), 4.2))
     for j, name in enumerate(names):
-        xs = [i - 0.4 + width * (j + 0.5) for i, t in enumerate(tasks) if (name, t) in drawn]
-        cells = [drawn[name, t] for t in tasks if (name, t) in drawn]
-        bars = ax.bar(xs, [100 * c["mean"] for c in cells], width * 0.9, label=name)
-        ax.vlines(xs, [100 * c["lo"] for c in cells], [100 * c["hi"] for c in cells], color="k", lw=1)
-        for x, c in zip(xs, cells):
-            ax.plot([x] * len(c["rates"]), [100 * v for v in c["rates"]], "o", ms=2.5, color="k",
-                    markerfacecolor=bars.patches[0].get_facecolor())
+        colour = f"C{j % 10}"
+        for i, t in enumerate(tasks):
+            x, c = i - 0.4 + width * (j + 0.5), drawn.get((name, t))
+            if c is None:  # no run: say so, not an empty place that reads as 0%
+                ax.text(x, 1, "not run", rotation=90, ha="center", va="bottom", fontsize=6, color="grey")
+                continue
+            ax.bar(x, 100 * c["mean"], width * 0.9, color=colour)
+            ax.vlines(x, 100 * c["lo"], 100 * c["hi"], color="k", lw=1)
+            ax.plot([x] * len(c["rates"]), [100 * v for v in c["rates"]], "o", ms=2.5, color="k", markerfacecolor=colour)
             if c["mean"] < 0.05:  # a bar too short to see: its value above the interval
                 ax.text(x, 100 * c["hi"] + 1, f"{100 * c['mean']:.0f}%", ha="center", va="bottom", fontsize=6)
-        for i, t in enumerate(tasks):
-            if (name, t) not in drawn:  # no run: say so, not an empty place that reads as 0%
-                ax.text(i - 0.4 + width * (j + 0.5), 1, "not run", rotation=90, ha="center", va="bottom",
-                        fontsize=6, color="grey")
     ax.set_xticks(range(len(tasks)), tasks, rotation=20, ha="right")
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
     ax.set_title("mean over seeds (bars), pooled 95% interval (lines), each seed (dots)", fontsize=9)
-    ax.legend(fontsize=7, ncol=min(3, len(names)), loc="lower left", bbox_to_anchor=(0, 1.08), frameon=False)
+    handles = [Patch(color=f"C{j % 10}", label=name) for j, name in enumerate(names)]
+    ax.legend(handles=handles, fontsize=7, ncol=min(3, len(names)), loc="lower left", bbox_to_anchor=(0, 1.08),
+              frameon=False)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
