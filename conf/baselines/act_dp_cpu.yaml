@@ -5,8 +5,8 @@
 # image batch). A step of 64 windows (benchmarks/baseline_step_cost.py): 1.6 s fp32 on one thread of a 2-core
 # AVX-512 Xeon without AMX (another fit beside it; 3.0 s with the kept bf16 autocast there: add
 # `--trainer.precision 32-true`), 4 h for 30 epochs of 313 steps; 0.31 s fp32, 0.24 s bf16 on two threads of an
-# AVX-512 EPYC with avx512_bf16, ~40 min of steps for 30 epochs (seed 100 fitted in 91 min with validation,
-# partly beside the test suite; RESULTS §9).
+# AVX-512 EPYC with avx512_bf16, ~40 min of steps for 30 epochs (seed 300 fitted alone in 59 min with
+# validation; seeds 100/200/300: 60 / 86 / 80% success, RESULTS §9).
 # python -m mtil fit --config conf/baselines/act_dp_cpu.yaml
 base: ../act_cpu.yaml
 trainer:
