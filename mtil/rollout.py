@@ -132,7 +132,7 @@ def run_episodes(
     (rendering simulators can take 0.3 GB each: 50 Robomimic image environments at once took 18.7 GB).
     An environment that raises is reported in its ``EpisodeResult.error``; the other episodes go on.
     ``deadline`` (a ``time.monotonic()`` value) stops every episode still running as a timeout.
-    ``progress``: a bar with this title over the control steps, with the episodes done and their success so far.
+    ``progress``: a bar with this title over the control steps, with the episodes done and how many are successful now.
     """
     reserve = memory_reserve() if reserve_bytes is None else reserve_bytes
     results: list[EpisodeResult] = []
@@ -147,6 +147,14 @@ def run_episodes(
         results += done
         frames = frames or recorded
     return results, frames
+
+
+def progress_text(results: list[EpisodeResult], live: list[bool]) -> str:
+    """The rollout bar's postfix: episodes ended, and how many are successful now — ended ones by their last step,
+    running ones by this step (ALOHA's episodes run to the horizon, so "ended" alone says nothing until the end)."""
+    ended = sum(not alive for alive in live)
+    now = sum(r.success and r.error is None for r in results)
+    return f"{ended}/{len(results)} episodes done, {now} successful now"
 
 
 def _run_group(policy: Policy, make_env: EnvFactory, seeds: list[int], aggregation: AggregationConfig | None,
@@ -191,9 +199,7 @@ def _run_group(policy: Policy, make_env: EnvFactory, seeds: list[int], aggregati
         if not any(live):
             break
         if progress is not None:
-            ended = [r for r, alive in zip(results, live) if not alive]
-            bar.set_postfix_str(f"{len(ended)}/{len(results)} episodes done, "
-                                f"{sum(r.success and r.error is None for r in ended)} succeeded", refresh=False)
+            bar.set_postfix_str(progress_text(results, live), refresh=False)
             bar.update(1)
         if deadline is not None and time.monotonic() > deadline:
             for i in range(len(seeds)):

@@ -15,7 +15,7 @@ from mtil.cli import cli_main, main
 from mtil.envs.memory import MemoryTaskEnv
 from mtil.nn import BackboneConfig, EncoderConfig
 from mtil.policy import MTILPolicy
-from mtil.rollout import AggregationConfig, run_episodes, run_episodes_parallel, summarize
+from mtil.rollout import AggregationConfig, EpisodeResult, progress_text, run_episodes, run_episodes_parallel, summarize
 
 
 class CrashingEnv(MemoryTaskEnv):
@@ -84,16 +84,21 @@ def test_crashing_env_is_reported_not_raised():
     assert s["errors"] == 2 and s["completed"] == 0 and s["success_rate"] is None and s["success_ci95"] is None
 
 
-def test_success_rate_counts_only_completed_episodes():
-    from mtil.rollout import EpisodeResult
+def test_progress_counts_running_episodes_that_are_successful_now():
+    """Episodes that run to the horizon (ALOHA's) count as successful while they are, not only once ended; an
+    episode that errored never counts."""
+    results = [EpisodeResult(0, success=True), EpisodeResult(1), EpisodeResult(2, success=True, error="step: boom"),
+               EpisodeResult(3, success=True)]
+    assert progress_text(results, [True, True, False, False]) == "2/4 episodes done, 2 successful now"
+    assert progress_text(results, [True, True, True, True]) == "0/4 episodes done, 2 successful now"
 
+
+def test_success_rate_counts_only_completed_episodes():
     s = summarize([EpisodeResult(0, success=True), EpisodeResult(1, success=False), EpisodeResult(2, error="boom")])
     assert s["completed"] == 2 and s["errors"] == 1 and s["success_rate"] == 0.5
 
 
 def test_failures_without_a_reason_are_counted_by_the_first_stage_missed():
-    from mtil.rollout import EpisodeResult
-
     s = summarize([EpisodeResult(0, stage_success=[True, True, False, False]), EpisodeResult(1, stage_success=[True, False, False, False]),
                    EpisodeResult(2, stage_success=[True, True, False, False]), EpisodeResult(3, stage_success=[False]),
                    EpisodeResult(4, stage_success=[False], failure="dropped it"), EpisodeResult(5, success=True, stage_success=[True])])
@@ -115,8 +120,6 @@ def test_workers_give_the_same_results():
 
 
 def test_summary_confidence_interval():
-    from mtil.rollout import EpisodeResult
-
     s = summarize([EpisodeResult(i, success=i < 8) for i in range(10)])
     assert s["success_rate"] == 0.8
     lo, hi = s["success_ci95"]
