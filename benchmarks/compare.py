@@ -162,7 +162,8 @@ def by_cell(rows: list[dict]) -> tuple[list[str], dict[tuple[str, str], list[dic
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
         groups.setdefault((label(r), r["task"]), []).append(r)
-    return [t for t in TASKS if any(task == t for _, task in groups)], groups
+    ran = {task for _, task in groups}
+    return [t for t in TASKS if t in ran], groups
 
 
 def table(rows: list[dict]) -> str:
