@@ -7,11 +7,30 @@ import shutil
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless simulator rendering, before any MuJoCo import
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):  # one of pytest-xdist's workers (pyproject's addopts: -n auto)
+    # Each worker gets its share of the cores, it and the processes it starts (CLI runs, DDP ranks, generation
+    # workers): with every worker on torch's default of all cores, OpenMP's threads oversubscribe the machine and a
+    # test of a few seconds took minutes (14 s alone, 202 s beside another worker, 2 cores).
+    _share = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(_share)
 
 import pytest
 import torch
 
 REPO = Path(__file__).resolve().parent.parent
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    torch.set_num_threads(_share)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: a worker per core, at most 4 and one per 4 GB of available memory (the image tests peak at
+    ~4 GB each), so a many-core machine with little memory does not run out of it."""
+    try:
+        avail_gb = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2**30
+    except (ValueError, OSError):
+        avail_gb = 8.0
+    return max(1, min(os.cpu_count() or 1, 4, int(avail_gb // 4)))
 
 
 @pytest.fixture(autouse=True)
