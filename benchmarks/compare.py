@@ -356,6 +356,11 @@ def main() -> None:
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     os.chdir(work)
+    from mtil.allocator import configure_allocator
+
+    note = configure_allocator()  # MTIL_MALLOC, as `python -m mtil` applies it
+    if note:
+        print(note, flush=True)
     from callbacks.memory import PeakMemory
     from mtil.checkpoints import newest_run
     from mtil.verbs.config import cli_main

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -30,10 +31,17 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.plugins.precision import Precision
 from lightning.pytorch.utilities import rank_zero_only
 
+from mtil.allocator import kernel_share_note
 from mtil.tracking import mlflow_logger
 
 FRAMES = 8  # frames per timed pass of each camera's encoder
 SLOWER = 2.0  # a mixed precision this many times slower than full precision is worth a hint (timings are noisy)
+
+
+def cpu_times() -> tuple[float, float]:
+    """This process's user and system CPU seconds so far, all its threads."""
+    t = os.times()
+    return t.user, t.system
 
 
 def duration(seconds: float) -> str:
@@ -117,6 +125,7 @@ class FitETA(Callback):
         self._seen = 0
         self._last: float | None = None  # the end of the last timed interval: a step, or a pause between steps
         self._spent = 0.0
+        self._cpu: tuple[float, float] | None = None  # this process's (user, system) CPU seconds when timing began
         self.estimate: dict[str, Any] | None = None
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -138,6 +147,8 @@ class FitETA(Callback):
         if self._last is not None:
             self._spent += now - self._last
         if self._seen >= self.skip:
+            if self._last is None:
+                self._cpu = cpu_times()
             self._last = now
         timed = self._timed
         if timed > 0 and (timed >= self.steps or self._spent >= self.max_wait_s):  # slow steps: say it after a minute
@@ -223,6 +234,11 @@ class FitETA(Callback):
                 text += f", {what} ~ {duration(total)}"
                 self.estimate["seconds_to_finish"] = total
         text += "\n           (training steps only; validation and rollouts come on top)"
+        if device == "cpu" and self._cpu is not None:
+            user, system = (b - a for a, b in zip(self._cpu, cpu_times()))
+            hint = kernel_share_note(user, system)
+            if hint:
+                text += "\n" + hint
         print(text, flush=True)
         logger = mlflow_logger(trainer)
         if logger is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import sys
 
+from mtil.allocator import configure_allocator
 from mtil.verbs.config import cli_main
 
 LIGHTNING_VERBS = ("fit", "validate", "test", "predict")
@@ -36,6 +37,9 @@ def main(argv: list[str] | None = None) -> None:
         print(usage())
         return
     verb = argv[0]
+    note = configure_allocator()  # MTIL_MALLOC, before the verb allocates anything large
+    if note:
+        print(note, flush=True)
     if verb in LIGHTNING_VERBS:
         cli_main(argv)
         return
