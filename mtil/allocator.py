@@ -3,7 +3,7 @@
 glibc serves every allocation over its mmap threshold (128 kB, rising to at most 32 MB) with a fresh ``mmap`` and
 unmaps it when it is freed. A training step's activations are such allocations, so every step faults them in again
 page by page, the kernel zeroing each page: the CPU image fit of ``conf/act_cpu.yaml`` spent a third of its CPU
-time in the kernel on a 2-core VM and ran 2.1x faster with the kernel kept out of it (RESULTS.md §9, session 47).
+time in the kernel on a 2-core VM, and its steps took 8.2 s kept against 11-18 s (RESULTS.md §9, session 47).
 ``MTIL_MALLOC=keep`` turns glibc's mmap and trimming off in the process (``mallopt``: ``M_MMAP_MAX`` 0,
 ``M_TRIM_THRESHOLD`` -1), so what a step frees the next one reuses; the process then holds its peak until it
 exits, as PyTorch's CUDA caching allocator holds GPU memory. Unset or ``system``: glibc's defaults.
