@@ -22,9 +22,14 @@ CHOICES = ("system", "keep")
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # mallopt's parameters, from <malloc.h>
 
 
+def setting(environ: Mapping[str, str] = os.environ) -> str:
+    """``MTIL_MALLOC`` as given, normalised (unset or empty: ``system``); not checked against ``CHOICES``."""
+    return environ.get(ENV, "").strip().lower() or "system"
+
+
 def configure_allocator(environ: Mapping[str, str] = os.environ) -> str | None:
     """Applies ``MTIL_MALLOC`` to this process (and the processes it forks); the line to print, or None."""
-    value = environ.get(ENV, "system").strip().lower() or "system"
+    value = setting(environ)
     if value not in CHOICES:
         raise SystemExit(f"error: {ENV}={environ[ENV]!r}: expected one of {', '.join(CHOICES)}")
     if value == "system":
@@ -42,7 +47,7 @@ def kernel_share_note(user_s: float, system_s: float, environ: Mapping[str, str]
     """A hint when a CPU fit's training steps spent over a fifth of their CPU time in the kernel (page faults of
     memory freed and allocated again, most often) and ``MTIL_MALLOC=keep`` is not set; None otherwise."""
     total = user_s + system_s
-    if total <= 0 or system_s / total <= 0.2 or environ.get(ENV, "").strip().lower() == "keep":
+    if total <= 0 or system_s / total <= 0.2 or setting(environ) == "keep":
         return None
     return (f"           {system_s / total:.0%} of these steps' CPU time was in the kernel: {ENV}=keep in the "
             "environment may make them faster (README: Freed memory on a CPU)")
