@@ -8,7 +8,10 @@ A trial passes when the resumed run's final weights, optimizer and scheduler sta
 bit for bit and its MLflow metric history, as a set of (key, step, value), equals the reference's (timing
 metrics excepted) with no (key, step) logged twice.
 
-    python benchmarks/kill_resume.py [--trials 20] [--epochs 4] [--seed 0] [--workdir bench_kill]
+``--signal SIGTERM`` sends a scheduler's SIGTERM at the same moments instead of SIGKILL: then the fit must stop
+by itself with status 143, its MLflow run KILLED, and resume as exactly.
+
+    python benchmarks/kill_resume.py [--trials 20] [--epochs 4] [--seed 0] [--workdir bench_kill] [--signal SIGKILL]
 """
 
 from __future__ import annotations
@@ -77,6 +80,14 @@ def history(workdir: Path) -> tuple[set[tuple[str, int, float]], list[tuple[str,
     return triples, sorted(k for k, n in counts.items() if n > 1)
 
 
+def run_status(workdir: Path) -> str:
+    import mlflow
+
+    client = mlflow.MlflowClient(f"sqlite:///{workdir}/mlflow.db")
+    (r,) = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
+    return r.info.status
+
+
 def final_state(workdir: Path) -> dict[str, Any]:
     (last,) = list((workdir / "checkpoints" / "memory_cue").glob("*/last.ckpt"))
     ck = load_checkpoint(last)
@@ -100,7 +111,10 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--seed", type=int, default=0, help="seed of the kill moments")
     p.add_argument("--workdir", default="bench_kill")
+    p.add_argument("--signal", default="SIGKILL", choices=("SIGKILL", "SIGTERM"),
+                   help="SIGKILL: the process gets no say; SIGTERM: it stops itself, exits 143, the run KILLED")
     args = p.parse_args()
+    expected_rc = -9 if args.signal == "SIGKILL" else 143
     root = Path(args.workdir).resolve()
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
@@ -124,7 +138,7 @@ def main() -> None:
         phase = PHASES[i % len(PHASES)]
         tmpfs = (i + i // len(PHASES)) % 2 == 1  # half the trials, alternating within each phase
         epoch = rng.randrange(1, args.epochs)  # after the first last.ckpt, so that `last` has something
-        plan: dict[str, Any] = {"phase": phase, "epoch": epoch}
+        plan: dict[str, Any] = {"phase": phase, "epoch": epoch, "signal": args.signal}
         if phase == "train":
             plan["index"] = rng.randrange(0, 5)  # 5 training batches per epoch
         elif phase == "validation":
@@ -143,15 +157,17 @@ def main() -> None:
         killed = run(fit_args(args.epochs, str(data)), work, {**env, "MTIL_KILL_AT": json.dumps(plan)}, work / "log.txt")
         leftovers = [q.name for q in (work / "checkpoints").rglob(".*.tmp-*")]
         empty = [q.name for q in (work / "checkpoints").rglob("*.ckpt") if q.stat().st_size == 0]
+        status = run_status(work)  # before the resume sets it RUNNING again
         resumed = run(fit_args(args.epochs, str(data)) + ["--ckpt_path", "last"], work, env, work / "log.txt")
         row = {"trial": i, "phase": phase, "epoch": epoch, "tmpfs": tmpfs, "plan": plan, "kill_rc": killed,
-               "resume_rc": resumed, "tmp_left_by_kill": leftovers, "empty_ckpts": empty}
+               "resume_rc": resumed, "status_after_kill": status, "tmp_left_by_kill": leftovers, "empty_ckpts": empty}
         if resumed == 0:
             state, (hist, dups) = final_state(work), history(work)
             row.update(weights=same(state["state_dict"], ref_state["state_dict"]), optimizer=same(state["optimizer"], ref_state["optimizer"]),
                        scheduler=same(state["scheduler"], ref_state["scheduler"]), history=hist == ref_hist,
                        missing=len(ref_hist - hist), extra=len(hist - ref_hist), duplicates=len(dups))
-        row["ok"] = bool(killed == -9 and resumed == 0 and row.get("weights") and row.get("optimizer") and row.get("scheduler")
+        stopped_right = args.signal == "SIGKILL" or status == "KILLED"  # a SIGKILLed run is marked at the next start
+        row["ok"] = bool(killed == expected_rc and stopped_right and resumed == 0 and row.get("weights") and row.get("optimizer") and row.get("scheduler")
                          and row.get("history") and not row.get("duplicates") and not empty)
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -162,14 +178,17 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; torch {torch.__version__}; "
           f"{time.monotonic() - t0:.0f} s in all")
     print()
-    print("| phase killed | trials | TMPDIR on tmpfs | kill rc -9 | resumed | weights+optimizer+scheduler identical | metric history identical | duplicates | pass |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"signal: {args.signal}")
+    print(f"| phase stopped | trials | TMPDIR on tmpfs | exit status {expected_rc} | MLflow KILLED before the resume | resumed | "
+          "weights+optimizer+scheduler identical | metric history identical | duplicates | pass |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for phase in PHASES:
         rs = [r for r in rows if r["phase"] == phase]
         if not rs:
             continue
         cnt = lambda f: sum(1 for r in rs if f(r))  # noqa: E731
-        print(f"| {phase} | {len(rs)} | {cnt(lambda r: r['tmpfs'])} | {cnt(lambda r: r['kill_rc'] == -9)} | "
+        print(f"| {phase} | {len(rs)} | {cnt(lambda r: r['tmpfs'])} | {cnt(lambda r: r['kill_rc'] == expected_rc)} | "
+              f"{cnt(lambda r: r['status_after_kill'] == 'KILLED')} | "
               f"{cnt(lambda r: r['resume_rc'] == 0)} | {cnt(lambda r: r.get('weights') and r.get('optimizer') and r.get('scheduler'))} | "
               f"{cnt(lambda r: r.get('history'))} | {sum(r.get('duplicates', 0) for r in rs)} | {cnt(lambda r: r['ok'])} |")
     ok = sum(r["ok"] for r in rows)

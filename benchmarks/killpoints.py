@@ -6,7 +6,11 @@ process at a chosen moment of a fit, given as JSON in ``$MTIL_KILL_AT``:
 - ``{"phase": "rollout", "epoch": e, "delay_ms": d}``: d ms into the rollouts at the end of epoch e's
   validation (list this callback before the rollout callback);
 - ``{"phase": "checkpoint", "epoch": e, "delay_us": d}``: d µs after the temporary file of epoch e's last.ckpt
-  appears, i.e. while it is being written, fsynced or renamed (at the latest just before the rename).
+  appears, i.e. while it is being written, fsynced or renamed (at the latest just before the rename);
+- ``{"phase": "train_end"}``: when training ends, before the fit's closing rollouts and uploads.
+
+``"signal": "SIGTERM"`` (or any signal's name) in the plan sends that signal instead of SIGKILL: a scheduler's
+preemption, which the fit handles, where SIGKILL leaves it no say.
 """
 
 from __future__ import annotations
@@ -22,13 +26,17 @@ from typing import Any
 import lightning as L
 
 
+PLAN: dict[str, Any] = {}
+
+
 def die() -> None:
-    os.kill(os.getpid(), signal.SIGKILL)
+    os.kill(os.getpid(), getattr(signal, PLAN.get("signal", "SIGKILL")))
 
 
 class KillAt(L.Callback):
     def __init__(self) -> None:
         self.plan: dict[str, Any] = json.loads(os.environ.get("MTIL_KILL_AT", "{}") or "{}")
+        PLAN.update(self.plan)
 
     def _at(self, trainer: L.Trainer, phase: str) -> bool:
         return self.plan.get("phase") == phase and trainer.current_epoch == self.plan.get("epoch") and not trainer.sanity_checking
@@ -46,6 +54,10 @@ class KillAt(L.Callback):
         if self._at(trainer, "rollout"):
             threading.Timer(self.plan.get("delay_ms", 0) / 1000, die).start()
 
+    def on_train_end(self, trainer: L.Trainer, pl_module: Any) -> None:
+        if self.plan.get("phase") == "train_end":
+            die()
+
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: Any) -> None:
         if not self._at(trainer, "checkpoint"):
             return
@@ -58,6 +70,7 @@ class KillAt(L.Callback):
                     if delay:
                         time.sleep(delay)
                     die()
+                    return  # a signal the fit handles (SIGTERM) returns here: once is enough
                 time.sleep(20e-6)
 
         threading.Thread(target=watch, daemon=True).start()

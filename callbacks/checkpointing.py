@@ -9,12 +9,17 @@ Every write is atomic (``mtil.checkpoints.AtomicCheckpointIO``), a ``run.json`` 
 soon as the fit starts (what ``--ckpt_path last`` goes by), and ``last.ckpt`` is rewritten at the end of every
 training epoch and at the end of fit, after that epoch's metrics are in the logger, so that ``last`` is always
 the newest state and a resume neither repeats nor misses a metric.
+
+A fit stopped by SIGTERM (a scheduler's preemption, ``kill``) or Ctrl-C ends its MLflow run KILLED, not FAILED,
+and says which epoch ``last.ckpt`` holds and how to go on; ``cli_main`` then exits 143 (SIGTERM) instead of
+Lightning's 0, so a caller never takes a stopped fit for a finished one.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +28,9 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from mtil.checkpoints import AtomicCheckpointIO, mark_dead_runs_killed, pid_alive, write_run_marker
+from mtil.checkpoints import AtomicCheckpointIO, load_checkpoint, mark_dead_runs_killed, pid_alive, write_run_marker
 from mtil.models import log_policy_model
 from mtil.tracking import CKPT_RUN_KEY, checkpoint_artifact_dir, mlflow_logger
 
@@ -103,6 +109,17 @@ class RunCheckpoint(ModelCheckpoint):
             log_epoch_metrics_now(trainer)
             self._write_last(trainer)
 
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        if not isinstance(exception, (SIGTERMException, KeyboardInterrupt)) or trainer.state.fn != TrainerFn.FITTING:
+            return
+        logger = mlflow_logger(trainer)
+        if logger is not None:
+            logger.stopped_by = "SIGTERM" if isinstance(exception, SIGTERMException) else "Ctrl-C"
+        if trainer.is_global_zero:
+            print(stopped_message("SIGTERM" if isinstance(exception, SIGTERMException) else "Ctrl-C", trainer.current_epoch,
+                                  trainer.global_step, self.last_model_path or os.path.join(self.dirpath or ".", "last.ckpt")),
+                  file=sys.stderr, flush=True)
+
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if self._last_written_step != trainer.global_step:  # stopped inside an epoch (max_steps, max_time)
             self._write_last(trainer)
@@ -137,6 +154,16 @@ class RunCheckpoint(ModelCheckpoint):
         if epoch is not None:
             client.set_tag(run, "best_epoch", str(epoch))
         client.set_tag(run, "best_checkpoint_local", str(best.resolve()))
+
+
+def stopped_message(signal_name: str, epoch: int, step: int, last: str) -> str:
+    """What a fit stopped by a signal tells its user: where it stopped, what ``last.ckpt`` holds, how to go on."""
+    where = f"stopped by {signal_name} in epoch {epoch} (step {step})"
+    if not Path(last).is_file():
+        return f"{where}: no epoch had finished, so there is no last.ckpt; the same command starts the fit again"
+    held = load_checkpoint(last)
+    return (f"{where}: {last} holds the end of epoch {held['epoch']} (step {held['global_step']}); the same command "
+            f"with --ckpt_path last goes on from there")
 
 
 def best_epoch(path: str | Path) -> int | None:

@@ -152,6 +152,7 @@ class MTILMLFlowLogger(MLFlowLogger):
         self._seen: dict[tuple[str, int], float] | None = None  # (key, step) -> value already in the run
         self._status_before: str | None = None
         self.fitting = False  # set by RunCheckpoint while a fit runs: steps are then shifted to optimizer steps done
+        self.stopped_by: str | None = None  # set by RunCheckpoint when a signal stops the fit: the run ends KILLED
 
     @property
     def tracking_uri(self) -> str:
@@ -238,6 +239,8 @@ class MTILMLFlowLogger(MLFlowLogger):
                                     "the checkpoints it wrote are kept")
             self.experiment.set_terminated(self.run_id, "FINISHED")
             return
+        if status == "failed" and self.stopped_by:
+            status = "KILLED"  # stopped on request (SIGTERM, Ctrl-C), as `mtil runs` marks a SIGKILLed run
         super().finalize(status)
 
 

@@ -125,6 +125,39 @@ def test_last_is_written_every_epoch_and_at_the_end(workdir):
     assert load_checkpoint(last)["global_step"] == 4  # stopped inside epoch 2: written at fit end
 
 
+
+def test_sigterm_stops_the_fit_killed_exits_143_and_resumes(workdir):
+    """A scheduler's SIGTERM inside epoch 1: the fit stops after that batch, exits 143 (not Lightning's 0), says
+    what last.ckpt holds, and MLflow shows the run KILLED; the same command with --ckpt_path last finishes it.
+    A SIGTERM after the last training step leaves a finished fit, and still stops the caller; Ctrl-C exits 1, KILLED."""
+    args = tiny_fit_args(epochs=3)
+    plan = {"phase": "train", "epoch": 1, "index": 0, "signal": "SIGTERM"}
+    stopped = mtil(args + KILLER, workdir, {"MTIL_KILL_AT": json.dumps(plan)})
+    assert stopped.returncode == 143, stopped.stderr[-2000:]
+    (run_dir,) = (workdir / "checkpoints" / "memory_cue").iterdir()
+    assert re.search(r"stopped by SIGTERM in epoch 1 \(step 4\): \S+last\.ckpt holds the end of epoch 0 \(step 3\); "
+                     r"the same command with --ckpt_path last goes on", stopped.stderr), stopped.stderr[-2000:]
+    assert load_checkpoint(run_dir / "last.ckpt")["epoch"] == 0
+    client = mlflow_client()
+    (run,) = runs(client)
+    assert run.info.status == "KILLED"
+    resumed = mtil(args + ["--ckpt_path", "last"], workdir)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert load_checkpoint(run_dir / "last.ckpt")["global_step"] == 9
+    assert client.get_run(run.info.run_id).info.status == "FINISHED"
+    assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 3
+    late = mtil(tiny_fit_args(epochs=1, extra=["--checkpoint.root_dir", "ck_late"]) + KILLER, workdir,
+                {"MTIL_KILL_AT": json.dumps({"phase": "train_end", "signal": "SIGTERM"})})
+    assert late.returncode == 143 and "SIGTERM received after the fit's last step: the fit finished" in late.stderr
+    (late_run,) = [r for r in runs(client) if r.info.run_id != run.info.run_id]
+    assert late_run.info.status == "FINISHED"
+    assert load_checkpoint(next((workdir / "ck_late").glob("*/last.ckpt")))["global_step"] == 3
+    interrupted = mtil(tiny_fit_args(epochs=3, extra=["--checkpoint.root_dir", "ck_int"]) + KILLER, workdir,
+                       {"MTIL_KILL_AT": json.dumps({**plan, "signal": "SIGINT"})})  # Ctrl-C
+    assert interrupted.returncode == 1 and "stopped by Ctrl-C in epoch 1 (step 4)" in interrupted.stderr
+    (int_run,) = [r for r in runs(client) if r.info.run_id not in (run.info.run_id, late_run.info.run_id)]
+    assert int_run.info.status == "KILLED"
+
 # ---------------------------------------------------------------------------------------- 2. safe loading
 class Payload:
     def __init__(self, marker: Path) -> None:

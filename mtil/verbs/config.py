@@ -25,6 +25,7 @@ import torch
 import yaml
 from jsonargparse import Namespace
 from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from callbacks.checkpointing import RunCheckpoint
 from callbacks.eta import FitETA
@@ -36,6 +37,7 @@ from mtil.module import MTILModule, PolicyModule
 from mtil.tracking import CKPT_RUN_KEY, prepare_store, resolve_tracking_uri, run_name_for
 
 LOGGER_CLASS = "mtil.tracking.MTILMLFlowLogger"
+SIGTERM_STATUS = 128 + 15  # what a shell reports for a process ended by SIGTERM; a fit stopped by it exits so
 VerbArguments = Callable[[Any], None]  # adds a verb's own options to the parser
 
 
@@ -212,7 +214,9 @@ def cli_main(args: list[str] | None = None, run: bool = True, verb_arguments: Ve
     verbs = ("fit", "validate", "test", "predict")
     quiet = {"exit_on_error": False, **{v: {"exit_on_error": False} for v in verbs}}
     try:
-        return _cli(argv, run, verb_arguments, instantiate, quiet, stem)
+        cli = _cli(argv, run, verb_arguments, instantiate, quiet, stem)
+    except SIGTERMException:  # Lightning's is a SystemExit with status 0: a stopped fit must not read as finished
+        raise SystemExit(SIGTERM_STATUS) from None
     except ArgumentError as e:
         message = str(e)
         if argv and argv[0] in verbs and message.startswith(f"unrecognized arguments: {argv[0]}"):
@@ -226,6 +230,13 @@ def cli_main(args: list[str] | None = None, run: bool = True, verb_arguments: Ve
         if "Does not validate against any of the Union subtypes" not in str(e):
             raise
         raise SystemExit(short_error(f"python -m mtil {argv[0] if argv else ''}".strip(), str(e))) from None
+    if getattr(cli, "trainer", None) is not None and cli.trainer.received_sigterm:
+        # came after the last training step (the fit-end rollouts, the upload): the fit is whole, but the caller
+        # asked to stop, so nothing after it (a benchmark's evaluation) runs
+        print(f"SIGTERM received after the fit's last step: the fit finished and its checkpoints are written; "
+              f"exiting {SIGTERM_STATUS}", file=sys.stderr, flush=True)
+        raise SystemExit(SIGTERM_STATUS)
+    return cli
 
 
 def config_stem(argv: list[str]) -> str:
