@@ -153,6 +153,38 @@ def test_protocol_crashed_at_task_2_continues_there_with_the_same_results(workdi
     assert mlflow_client().get_run(resumed["mlflow_run_id"]).info.status == "FINISHED"
 
 
+
+@pytest.mark.slow
+def test_sigterm_in_task_2_stops_the_protocol_killed_with_143_and_it_goes_on_there(workdir, monkeypatch, capsys):
+    """A scheduler's SIGTERM during the second task's fit: exit status 143 (Lightning's own is 0), the parent run
+    KILLED, the first task's state kept; --ckpt_path last trains task 2 and finishes the same parent run."""
+    import os
+    import signal
+
+    from mtil.lifelong import protocol
+
+    config = two_memory_tasks(workdir, "ewc")
+    real = protocol.SuccessCurve.on_train_start
+
+    def preempt_task_1(self, trainer, pl_module):
+        if self.task == 1:
+            os.kill(os.getpid(), signal.SIGTERM)  # Lightning's handler notes it; the fit stops after this batch
+        real(self, trainer, pl_module)
+
+    monkeypatch.setattr(protocol.SuccessCurve, "on_train_start", preempt_task_1)
+    with pytest.raises(SystemExit) as stopped:
+        lifelong_main(["--config", config, *TINY, "--checkpoint.root_dir", "ck_term"])
+    assert stopped.value.code == 143
+    (state,) = (workdir / "ck_term" / "lifelong").glob("*/lifelong_state.pt")
+    assert f"stopped by SIGTERM in task 2/2; the 1 finished task in {state.relative_to(workdir)}: --ckpt_path last goes on from task 2" \
+        in capsys.readouterr().err
+    client = mlflow_client()
+    assert client.get_run(state.parent.name).info.status == "KILLED"
+    monkeypatch.setattr(protocol.SuccessCurve, "on_train_start", real)
+    resumed = lifelong_main(["--config", config, *TINY, "--checkpoint.root_dir", "ck_term", "--ckpt_path", "last"])
+    assert resumed["mlflow_run_id"] == state.parent.name and np.array(resumed["success_matrix"]).shape == (2, 2)
+    assert client.get_run(state.parent.name).info.status == "FINISHED"
+
 def test_invalid_lifelong_section_stops_before_training(workdir):
     with pytest.raises(SystemExit, match=r"lifelong\.eval_every must be >= 1, got 0"):
         lifelong_main(["--config", two_memory_tasks(workdir, "ewc"), *TINY, "--lifelong.eval_every", "0"])

@@ -10,6 +10,7 @@ import copy
 import itertools
 import json
 import os
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -152,6 +154,8 @@ def run(cfg: LifelongConfig, dm0: Any, build_fit: BuildFit, exp_name: str = "lif
             curve_cb = SuccessCurve(dm, task, cfg, log)
             trainer.callbacks.append(curve_cb)
             trainer.fit(module, datamodule=dm)
+            if trainer.received_sigterm:  # after the task's last step: the next task's fit would forget it
+                raise SIGTERMException
             curves.append(curve_cb.curve)
             module.policy.load_state_dict(curve_cb.best_state)
             state = {k: v.detach().clone() for k, v in module.policy.state_dict().items()}
@@ -182,6 +186,12 @@ def run(cfg: LifelongConfig, dm0: Any, build_fit: BuildFit, exp_name: str = "lif
             plot = success_matrix_plot(success, names, Path(tmp) / "success_matrix.png")
             client.log_artifact(parent, str(plot))
         client.set_terminated(parent)
+    except SIGTERMException:  # stopped on request: the tasks done so far are in the state file
+        client.set_terminated(parent, status="KILLED")
+        kept = (f"the {stage} finished task{'s' if stage > 1 else ''} in {state_path}: --ckpt_path last goes on from task {stage + 1}"
+                if state_path is not None and stage else "no task had finished: the same command starts again")
+        print(f"[lifelong] stopped by SIGTERM in task {stage + 1}/{K}; {kept}", file=sys.stderr, flush=True)
+        raise
     except BaseException:
         client.set_terminated(parent, status="FAILED")
         raise

@@ -16,11 +16,12 @@ from pathlib import Path
 from typing import Any, Optional
 
 import lightning as L
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from callbacks.rollout import RolloutCallback
 from mtil.lifelong.config import LifelongConfig
 from mtil.lifelong.protocol import STATE_FILE, run
-from mtil.verbs.config import cli_main, expand_base_configs, verb_config
+from mtil.verbs.config import SIGTERM_STATUS, cli_main, expand_base_configs, verb_config
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -49,7 +50,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         cli.trainer.callbacks = [c for c in cli.trainer.callbacks if not isinstance(c, RolloutCallback)]
         return cli.trainer, cli.model
 
-    return run(cfg, probe.datamodule, build_fit, state_dir=state_dir, resume_from=resume)
+    try:
+        return run(cfg, probe.datamodule, build_fit, state_dir=state_dir, resume_from=resume)
+    except SIGTERMException:  # Lightning's exits 0; a stopped protocol must not read as finished
+        raise SystemExit(SIGTERM_STATUS) from None
 
 
 def arguments(parser: Any) -> None:
