@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from mtil.checkpoints import AtomicCheckpointIO, load_checkpoint, mark_dead_runs_killed, pid_alive, write_run_marker
-from mtil.models import log_policy_model
+from mtil.models import log_policy_model, logged_policy_model
 from mtil.tracking import CKPT_RUN_KEY, checkpoint_artifact_dir, mlflow_logger
 
 
@@ -131,6 +131,9 @@ class RunCheckpoint(ModelCheckpoint):
         if logger is None or not getattr(logger, "_log_model", False) or not self.best_model_path:
             return
         try:
+            self.best_model_uri = logged_policy_model(logger.experiment, logger.run_id, self.best_model_path)
+            if self.best_model_uri:
+                return  # a resume that did not change the best checkpoint
             score = float(self.best_model_score) if self.best_model_score is not None else None
             step = best_step(self.best_model_path)
             uri = log_policy_model(logger.experiment, logger.experiment_id, logger.run_id, self.best_model_path, score,

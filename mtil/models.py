@@ -51,6 +51,20 @@ def write_model_dir(ckpt: dict[str, Any], out: Path) -> Path:
     return out
 
 
+def logged_policy_model(client: Any, run_id: str, ckpt_path: str | Path) -> str | None:
+    """The URI of the run's ``policy`` model when it is already ``ckpt_path`` (a resume that did not change the
+    best checkpoint logs neither a second model nor a second ``best/val_loss``), else None."""
+    uri = client.get_run(run_id).data.tags.get("best_model")
+    if not uri:
+        return None
+    try:
+        model = client.get_logged_model(uri.removeprefix("models:/"))
+    except Exception:  # noqa: BLE001 - deleted, or a store without logged models: log it again
+        return None
+    same = model.params.get("checkpoint") == Path(ckpt_path).name and str(model.status).endswith("READY")
+    return uri if same else None
+
+
 def log_policy_model(client: Any, experiment_id: str, run_id: str, ckpt_path: str | Path, val_loss: float | None,
                      step: int, registered_model_name: str | None = None) -> str:
     """Log ``ckpt_path`` as the run's ``policy`` model (READY only once its files are stored); register a version

@@ -228,6 +228,13 @@ def test_the_best_policy_is_an_mlflow_model_loadable_in_one_line_and_registered(
     assert summary["completed"] == 2
     (stored,) = list(Path(workdir).glob("checkpoints/memory_cue/_models/*/policy.ckpt"))  # fetched for evaluate
     assert "optimizer_states" not in load_checkpoint(stored) and "state_dict" in load_checkpoint(stored)
+    # the finished run resumed with nothing left to train (a SIGTERM after its last step, then the same command
+    # with --ckpt_path last): its best checkpoint is unchanged, so no second model, version or best/val_loss
+    cli_main(tiny_fit_args(epochs=2, extra=["--trainer.logger.init_args.registered_model_name", "memory-policy",
+                                            "--ckpt_path", "last"]))
+    assert [m.model_id for m in client.search_logged_models([exp])] == [model.model_id]
+    assert len(client.search_model_versions("name='memory-policy'")) == 1
+    assert len(client.get_metric_history(run.info.run_id, "best/val_loss")) == 1
 
 
 def test_runs_lists_fits_and_marks_a_killed_run_killed(workdir, capsys):
