@@ -158,15 +158,17 @@ def main() -> None:
         leftovers = [q.name for q in (work / "checkpoints").rglob(".*.tmp-*")]
         empty = [q.name for q in (work / "checkpoints").rglob("*.ckpt") if q.stat().st_size == 0]
         status = run_status(work)  # before the resume sets it RUNNING again
+        after_last_step = "SIGTERM received after the fit's last step" in (work / "log.txt").read_text(errors="replace")
         resumed = run(fit_args(args.epochs, str(data)) + ["--ckpt_path", "last"], work, env, work / "log.txt")
         row = {"trial": i, "phase": phase, "epoch": epoch, "tmpfs": tmpfs, "plan": plan, "kill_rc": killed,
-               "resume_rc": resumed, "status_after_kill": status, "tmp_left_by_kill": leftovers, "empty_ckpts": empty}
+               "resume_rc": resumed, "status_after_kill": status, "after_last_step": after_last_step, "tmp_left_by_kill": leftovers, "empty_ckpts": empty}
         if resumed == 0:
             state, (hist, dups) = final_state(work), history(work)
             row.update(weights=same(state["state_dict"], ref_state["state_dict"]), optimizer=same(state["optimizer"], ref_state["optimizer"]),
                        scheduler=same(state["scheduler"], ref_state["scheduler"]), history=hist == ref_hist,
                        missing=len(ref_hist - hist), extra=len(hist - ref_hist), duplicates=len(dups))
-        stopped_right = args.signal == "SIGKILL" or status == "KILLED"  # a SIGKILLed run is marked at the next start
+        # a SIGKILLed run is marked at the next start; one SIGTERMed after its last step has finished
+        stopped_right = args.signal == "SIGKILL" or status == ("FINISHED" if after_last_step else "KILLED")
         row["ok"] = bool(killed == expected_rc and stopped_right and resumed == 0 and row.get("weights") and row.get("optimizer") and row.get("scheduler")
                          and row.get("history") and not row.get("duplicates") and not empty)
         rows.append(row)
@@ -179,7 +181,7 @@ def main() -> None:
           f"{time.monotonic() - t0:.0f} s in all")
     print()
     print(f"signal: {args.signal}")
-    print(f"| phase stopped | trials | TMPDIR on tmpfs | exit status {expected_rc} | MLflow KILLED before the resume | resumed | "
+    print(f"| phase stopped | trials | TMPDIR on tmpfs | exit status {expected_rc} | MLflow KILLED (FINISHED: after the last step) | resumed | "
           "weights+optimizer+scheduler identical | metric history identical | duplicates | pass |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for phase in PHASES:
@@ -188,7 +190,7 @@ def main() -> None:
             continue
         cnt = lambda f: sum(1 for r in rs if f(r))  # noqa: E731
         print(f"| {phase} | {len(rs)} | {cnt(lambda r: r['tmpfs'])} | {cnt(lambda r: r['kill_rc'] == expected_rc)} | "
-              f"{cnt(lambda r: r['status_after_kill'] == 'KILLED')} | "
+              f"{cnt(lambda r: r['status_after_kill'] == 'KILLED')} ({cnt(lambda r: r['after_last_step'])}) | "
               f"{cnt(lambda r: r['resume_rc'] == 0)} | {cnt(lambda r: r.get('weights') and r.get('optimizer') and r.get('scheduler'))} | "
               f"{cnt(lambda r: r.get('history'))} | {sum(r.get('duplicates', 0) for r in rs)} | {cnt(lambda r: r['ok'])} |")
     ok = sum(r["ok"] for r in rows)
