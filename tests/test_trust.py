@@ -8,6 +8,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -33,8 +34,10 @@ def mtil(args: list[str], cwd: Path, env: dict[str, str] | None = None, timeout:
     """``python -m mtil ARGS`` as a user runs it, with the kill instrument importable."""
     full = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "benchmarks"), str(REPO)]), **(env or {})}
     full.pop("MLFLOW_TRACKING_URI", None)
+    # SIGINT back to its default: a pytest-xdist worker ignores it, the child would inherit that, and Python then
+    # never raises KeyboardInterrupt (what Ctrl-C in a terminal gives the fit)
     return subprocess.run([sys.executable, "-m", "mtil", *args], cwd=cwd, env=full, capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 KILLER = ["--trainer.callbacks+=killpoints.KillAt"]
