@@ -61,31 +61,28 @@ def run(cmd: list[str], cwd: Path, env: dict[str, str], log: Path) -> int:
         return subprocess.run(cmd, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT, timeout=900).returncode
 
 
-def history(workdir: Path) -> tuple[set[tuple[str, int, float]], list[tuple[str, int]]]:
-    """(set of (key, step, value) without timing metrics, (key, step) pairs logged more than once)."""
+def only_run(workdir: Path) -> tuple[Any, Any]:
+    """(MLflow client, the one run) of a trial's or the reference's store."""
     import mlflow
 
     client = mlflow.MlflowClient(f"sqlite:///{workdir}/mlflow.db")
-    exps = client.search_experiments()
-    runs = [r for e in exps for r in client.search_runs([e.experiment_id])]
+    runs = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
     assert len(runs) == 1, f"{workdir}: {len(runs)} runs, expected 1"
-    rid = runs[0].info.run_id
+    return client, runs[0]
+
+
+def history(workdir: Path) -> tuple[set[tuple[str, int, float]], list[tuple[str, int]]]:
+    """(set of (key, step, value) without timing metrics, (key, step) pairs logged more than once)."""
+    client, run = only_run(workdir)
+    rid = run.info.run_id
     triples, counts = set(), collections.Counter()
-    for key in runs[0].data.metrics:
+    for key in run.data.metrics:
         if is_timing(key):
             continue
         for m in client.get_metric_history(rid, key):
             triples.add((m.key, int(m.step), float(m.value)))
             counts[(m.key, int(m.step))] += 1
     return triples, sorted(k for k, n in counts.items() if n > 1)
-
-
-def run_status(workdir: Path) -> str:
-    import mlflow
-
-    client = mlflow.MlflowClient(f"sqlite:///{workdir}/mlflow.db")
-    (r,) = [r for e in client.search_experiments() for r in client.search_runs([e.experiment_id])]
-    return r.info.status
 
 
 def final_state(workdir: Path) -> dict[str, Any]:
@@ -157,7 +154,7 @@ def main() -> None:
         killed = run(fit_args(args.epochs, str(data)), work, {**env, "MTIL_KILL_AT": json.dumps(plan)}, work / "log.txt")
         leftovers = [q.name for q in (work / "checkpoints").rglob(".*.tmp-*")]
         empty = [q.name for q in (work / "checkpoints").rglob("*.ckpt") if q.stat().st_size == 0]
-        status = run_status(work)  # before the resume sets it RUNNING again
+        status = only_run(work)[1].info.status  # before the resume sets it RUNNING again
         after_last_step = "SIGTERM received after the fit's last step" in (work / "log.txt").read_text(errors="replace")
         resumed = run(fit_args(args.epochs, str(data)) + ["--ckpt_path", "last"], work, env, work / "log.txt")
         row = {"trial": i, "phase": phase, "epoch": epoch, "tmpfs": tmpfs, "plan": plan, "kill_rc": killed,

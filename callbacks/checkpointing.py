@@ -112,13 +112,13 @@ class RunCheckpoint(ModelCheckpoint):
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
         if not isinstance(exception, (SIGTERMException, KeyboardInterrupt)) or trainer.state.fn != TrainerFn.FITTING:
             return
+        by = "SIGTERM" if isinstance(exception, SIGTERMException) else "Ctrl-C"
         logger = mlflow_logger(trainer)
         if logger is not None:
-            logger.stopped_by = "SIGTERM" if isinstance(exception, SIGTERMException) else "Ctrl-C"
+            logger.stopped_by = by
         if trainer.is_global_zero:
-            print(stopped_message("SIGTERM" if isinstance(exception, SIGTERMException) else "Ctrl-C", trainer.current_epoch,
-                                  trainer.global_step, self.last_model_path or os.path.join(self.dirpath or ".", "last.ckpt")),
-                  file=sys.stderr, flush=True)
+            last = self.last_model_path or os.path.join(self.dirpath or ".", "last.ckpt")
+            print(stopped_message(by, trainer.current_epoch, trainer.global_step, last), file=sys.stderr, flush=True)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if self._last_written_step != trainer.global_step:  # stopped inside an epoch (max_steps, max_time)

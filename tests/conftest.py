@@ -7,18 +7,19 @@ import shutil
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless simulator rendering, before any MuJoCo import
-if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):  # one of pytest-xdist's workers (pyproject's addopts: -n auto)
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT") or 0)  # set in pytest-xdist's workers (-n auto)
+_share = max(1, (os.cpu_count() or 1) // _workers) if _workers else None
+if _share:
     # Each worker gets its share of the cores, it and the processes it starts (CLI runs, DDP ranks, generation
     # workers): with every worker on torch's default of all cores, OpenMP's threads oversubscribe the machine and a
     # test of a few seconds took minutes (14 s alone, 202 s beside another worker, 2 cores).
-    _share = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(_share)
 
 import pytest
 import torch
 
 REPO = Path(__file__).resolve().parent.parent
-if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+if _share:
     torch.set_num_threads(_share)
 
 
